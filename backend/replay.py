@@ -1,0 +1,146 @@
+"""Streaming a recorded pose graph: the factor stream, the reference batch solution, the scores.
+
+The stream is in wire format (the dicts a client POSTs), one batch per pose in index order: the batch that adds
+pose ``k`` carries every edge whose later endpoint is ``k``. The edge joining ``k`` to ``k-1`` (else the first edge
+to an earlier pose) is the ``between`` that creates ``k``; every other edge is a ``loop_closure`` candidate.
+The same stream feeds an in-process :class:`~backend.session.Session` and the HTTP client, so both replay
+identically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from pydantic import TypeAdapter
+
+from backend.conventions import PoseKey, pose_to_t_q
+from backend.factors.specs import FactorSpec
+from backend.io.graphs import Edge, PoseGraph
+
+#: Standard deviation (rad, m) of the prior that anchors the first pose of a replayed graph.
+ANCHOR_SIGMA = 1e-4
+
+_FACTORS = TypeAdapter(list[FactorSpec])
+
+
+def wire_pose(pose: gtsam.Pose3) -> dict:
+    t, q = pose_to_t_q(pose)
+    return {"t": t, "q_wxyz": q}
+
+
+def key_of(robot: str, index: int) -> str:
+    return f"{robot}/{index}"
+
+
+@dataclass(frozen=True)
+class StreamBatch:
+    """The factors that add one pose; ``edges`` are the graph edges they carry (for scoring)."""
+
+    index: int
+    factors: list[dict]
+    edges: list[Edge]
+
+
+def graph_stream(graph: PoseGraph, robot: str = "r", with_ids: bool = True) -> Iterator[StreamBatch]:
+    """The time-ordered factor stream of ``graph`` (see module docstring)."""
+    by_later: dict[int, list[tuple[int, Edge]]] = {}
+    for n, edge in enumerate(graph.edges):
+        by_later.setdefault(max(edge.i, edge.j), []).append((n, edge))
+    indices = graph.indices
+    first = indices[0]
+    for k in indices:
+        factors: list[dict] = []
+        if k == first:
+            factors.append({
+                "type": "prior", "key": key_of(robot, k), "pose": wire_pose(graph.initial[k]),
+                "sigmas": [ANCHOR_SIGMA] * 6, **({"id": "prior"} if with_ids else {}),
+            })
+        edges = by_later.get(k, [])
+        creator = _creator(k, edges)
+        for n, edge in edges:
+            kind = "between" if n == creator else "loop_closure"
+            factor = {
+                "type": kind, "from": key_of(robot, edge.i), "to": key_of(robot, edge.j),
+                "measured": wire_pose(edge.T_i_j), "information": edge.information.tolist(),
+            }
+            if with_ids:
+                factor["id"] = f"e{n}"
+            factors.append(factor)
+        yield StreamBatch(k, factors, [e for _, e in edges])
+
+
+def _creator(k: int, edges: list[tuple[int, Edge]]) -> int | None:
+    """Which edge creates pose ``k``: the one to ``k-1`` if any, else the first one to an earlier pose."""
+    fallback = None
+    for n, edge in edges:
+        other = edge.i if edge.j == k else edge.j
+        if other == k - 1:
+            return n
+        if fallback is None and other < k:
+            fallback = n
+    return fallback
+
+
+def parse_factors(batch: list[dict]) -> list:
+    """Validate a wire-format batch into factor specs (what the API does for a POST body)."""
+    return _FACTORS.validate_python(batch)
+
+
+def dataset_graph(graph: PoseGraph, key: Callable[[int], int]) -> gtsam.NonlinearFactorGraph:
+    """The graph's own Gaussian factors (no robust kernels) plus the replay's anchor prior, on ``key(i)``."""
+    factors = gtsam.NonlinearFactorGraph()
+    first = graph.indices[0]
+    factors.add(gtsam.PriorFactorPose3(key(first), graph.initial[first],
+                                       gtsam.noiseModel.Isotropic.Sigma(6, ANCHOR_SIGMA)))
+    cache: dict[bytes, gtsam.noiseModel.Base] = {}
+    for e in graph.edges:
+        raw = e.information.tobytes()
+        noise = cache.get(raw)
+        if noise is None:
+            noise = cache[raw] = gtsam.noiseModel.Gaussian.Information(e.information)
+        factors.add(gtsam.BetweenFactorPose3(key(e.i), key(e.j), e.T_i_j, noise))
+    return factors
+
+
+def initial_values(graph: PoseGraph, key: Callable[[int], int]) -> gtsam.Values:
+    values = gtsam.Values()
+    for i, pose in graph.initial.items():
+        values.insert(key(i), pose)
+    return values
+
+
+@dataclass(frozen=True)
+class BatchSolution:
+    values: gtsam.Values
+    error: float
+    seconds: float
+    iterations: int
+
+
+def batch_lm(graph: PoseGraph, key: Callable[[int], int] = lambda i: gtsam.symbol("x", i)) -> BatchSolution:
+    """Levenberg-Marquardt on the dataset graph from the file's initial values (or chained odometry)."""
+    import time
+
+    factors = dataset_graph(graph, key)
+    start = time.perf_counter()
+    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, initial_values(graph, key),
+                                                  gtsam.LevenbergMarquardtParams())
+    values = optimizer.optimize()
+    return BatchSolution(values, factors.error(values), time.perf_counter() - start, optimizer.iterations())
+
+
+def session_values(session, graph: PoseGraph, robot: str) -> gtsam.Values:
+    """The session's estimate of ``graph``'s poses, keyed like :func:`dataset_graph` with ``session.codec``."""
+    estimate = session.estimate()
+    values = gtsam.Values()
+    for i in graph.indices:
+        gkey = session.codec.pose(PoseKey(robot, i))
+        values.insert(gkey, estimate.atPose3(gkey))
+    return values
+
+
+def positions(values: gtsam.Values, keys: list[int]) -> np.ndarray:
+    return np.array([values.atPose3(k).translation() for k in keys])

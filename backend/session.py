@@ -1,0 +1,716 @@
+"""One map: an iSAM2 smoother on Pose3, fed atomic batches of validated factors.
+
+State model: the iSAM2 object is a deterministic function of a *checkpoint* (a factor graph and the values it
+was seeded with, empty at first) and the *journal* of ``ISAM2.update`` calls made since. That gives
+- atomic batches: a batch that GTSAM rejects half-way is undone by rebuilding from checkpoint + journal;
+- batch-quality answers: :meth:`Session.refine` solves the whole graph with Levenberg-Marquardt and installs the
+  result as a new checkpoint, replaying whatever arrived meanwhile, so the stream never waits for it;
+- the same estimate after a restart, by replaying the same batches.
+
+The session is not thread-safe; the service serialises writers per session (see ``api``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+from pydantic import BaseModel, Field
+
+from backend.conventions import KeyCodec, PoseKey
+from backend.errors import (
+    ConflictError,
+    InputError,
+    NotAnchoredError,
+    NotFoundError,
+    OptimizationError,
+    UnknownKeyError,
+)
+from backend.factors.specs import (
+    BetweenFactor,
+    ImuFactor,
+    LoopClosureFactor,
+    PositionFactor,
+    PriorFactor,
+    RobustKernel,
+)
+from backend.verification import Candidate, Decision, Status, Verifier, closure_factor
+from backend.verification.robust import RobustKernelVerifier
+
+log = logging.getLogger(__name__)
+
+Spec = PriorFactor | BetweenFactor | LoopClosureFactor | PositionFactor | ImuFactor
+
+
+class SessionConfig(BaseModel):
+    """iSAM2 and refinement settings of one session."""
+
+    factorization: Literal["CHOLESKY", "QR"] = Field(
+        default="CHOLESKY", description="Cholesky is ~2x faster; QR survives nearly singular information."
+    )
+    qr_fallback: bool = Field(
+        default=True, description="On an indeterminate system under Cholesky, rebuild with QR and retry the batch."
+    )
+    relinearize_threshold: float = Field(default=0.1, gt=0)
+    relinearize_skip: int = Field(default=10, ge=1)
+    refine_max_iterations: int = Field(default=100, ge=1)
+    refine_relative_tolerance: float = Field(default=1e-7, gt=0)
+
+    def isam2_params(self, factorization: str | None = None) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setFactorization(factorization or self.factorization)
+        params.setRelinearizeThreshold(self.relinearize_threshold)
+        params.relinearizeSkip = self.relinearize_skip
+        return params
+
+
+@dataclass
+class FactorRecord:
+    """A factor the session holds (or held): its spec, what entered GTSAM, and its fate."""
+
+    index: int
+    spec: Spec
+    batch: int
+    status: str  # "applied" for non-closures, else a verification Status value
+    reason: str
+    gtsam_factor: gtsam.NonlinearFactor | None = None
+    slot: int | None = None  # index in iSAM2's factor list while active
+    candidate: Candidate | None = None
+    kernel: RobustKernel | None = None  # an accepted closure's kernel, as the verifier chose it
+
+    @property
+    def active(self) -> bool:
+        return self.slot is not None
+
+    def result(self, duplicate: bool = False) -> FactorResult:
+        return FactorResult(
+            index=self.index, id=self.spec.id, type=self.spec.type, status=self.status, reason=self.reason,
+            duplicate=duplicate,
+        )
+
+
+@dataclass(frozen=True)
+class FactorResult:
+    """Per-factor outcome of a batch."""
+
+    index: int
+    id: str | None
+    type: str
+    status: str
+    reason: str
+    duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class DecisionEvent:
+    """One entry of the loop-closure decision log."""
+
+    index: int
+    id: str | None
+    from_: str
+    to: str
+    source: str
+    score: float | None
+    status: str
+    reason: str
+    batch: int
+    wall_time: float
+
+
+@dataclass
+class BatchResult:
+    batch: int
+    factors: list[FactorResult]
+    latest: dict[str, tuple[PoseKey, gtsam.Pose3]]
+    created: list[PoseKey]
+    update_s: float
+
+
+@dataclass
+class _Update:
+    """One journaled ``ISAM2.update`` call, replayable onto any iSAM2 holding the same records.
+
+    Removals are records, not slot numbers: slots are resolved when the update runs, so the same journal
+    entry replays after a rebuild or onto a re-seeded smoother.
+    """
+
+    factors: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    added: list[FactorRecord]  # records whose factors are ``factors``, in order
+    removed: list[FactorRecord] = field(default_factory=list)
+
+
+@dataclass
+class RefineJob:
+    """A batch solve of a snapshot of the graph; run :meth:`run` without holding the session."""
+
+    journal_length: int
+    checkpoint_id: int
+    graph: gtsam.NonlinearFactorGraph
+    records: list[FactorRecord]
+    initial: gtsam.Values
+    params: gtsam.LevenbergMarquardtParams
+    result: gtsam.Values | None = None
+    initial_error: float = float("nan")
+    final_error: float = float("nan")
+    iterations: int = 0
+    seconds: float = 0.0
+
+    def run(self) -> RefineJob:
+        start = time.perf_counter()
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, self.initial, self.params)
+        self.result = optimizer.optimize()
+        self.iterations = optimizer.iterations()
+        self.initial_error = self.graph.error(self.initial)
+        self.final_error = self.graph.error(self.result)
+        self.seconds = time.perf_counter() - start
+        return self
+
+
+@dataclass
+class RefineResult:
+    installed: bool
+    initial_error: float
+    final_error: float
+    iterations: int
+    solve_s: float
+    install_s: float
+    replayed_updates: int
+
+
+@dataclass
+class _RobotState:
+    latest_index: int = -1
+    latest_key: int = 0
+    latest_pose: gtsam.Pose3 | None = None
+    fresh: bool = False  # latest_pose reflects the last update
+    indices: list[int] = field(default_factory=list)
+
+
+class Session:
+    """A map: iSAM2 on Pose3 over any number of robots, keys ``"<robot>/<index>"``."""
+
+    def __init__(self, name: str = "default", config: SessionConfig | None = None,
+                 verifier: Verifier | None = None) -> None:
+        self.name = name
+        self.config = config or SessionConfig()
+        self.verifier = verifier or RobustKernelVerifier()
+        self.codec = KeyCodec()
+        self._factorization = self.config.factorization
+        self._isam = gtsam.ISAM2(self.config.isam2_params(self._factorization))
+        self._checkpoint: tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[FactorRecord]] | None = None
+        self._checkpoint_id = 0
+        self._journal: list[_Update] = []
+        self._records: list[FactorRecord] = []
+        self._by_id: dict[str, FactorRecord] = {}
+        self._robots: dict[str, _RobotState] = {}
+        self._known: set[int] = set()
+        self._anchored: set[int] = set()  # pose keys that carry a prior
+        self._stamps: dict[int, float] = {}
+        self._decisions: list[DecisionEvent] = []
+        self._batches = 0
+        self._key_memo: dict[str, tuple[PoseKey, int]] = {}
+        self._estimate: gtsam.Values | None = None
+        self.version = 0  # bumps on every change of the estimate
+
+    # ------------------------------------------------------------------------------------ properties
+    @property
+    def factorization(self) -> str:
+        return self._factorization
+
+    @property
+    def robots(self) -> list[str]:
+        return list(self._robots)
+
+    @property
+    def num_poses(self) -> int:
+        return len(self._known)
+
+    @property
+    def num_factors(self) -> int:
+        return sum(1 for r in self._records if r.active)
+
+    @property
+    def records(self) -> Sequence[FactorRecord]:
+        return self._records
+
+    @property
+    def decisions(self) -> Sequence[DecisionEvent]:
+        return self._decisions
+
+    def stamp(self, key: PoseKey) -> float | None:
+        return self._stamps.get(self.codec.pose(key))
+
+    # ---------------------------------------------------------------------------------------- writes
+    def apply(self, specs: Sequence[Spec]) -> BatchResult:
+        """Validate ``specs`` as a whole, then apply them in one iSAM2 update; all or nothing."""
+        start = time.perf_counter()
+        plan = _BatchPlan(self, specs)
+        plan.validate()
+        batch = self._batches + 1
+        if not plan.new_records:
+            self._batches = batch
+            return BatchResult(batch, plan.results(), {}, [], time.perf_counter() - start)
+        decisions = self._decide(plan)
+        update = plan.build(batch, decisions)
+        self._run_update(update, what=f"batch {batch}")
+        self._commit(plan, update, batch, decisions)
+        latest = self._refresh_latest(plan.touched_robots)
+        self._after_update()
+        return BatchResult(batch, plan.results(), latest, plan.created, time.perf_counter() - start)
+
+    def retract(self, factor_id: str) -> FactorResult:
+        """Remove the active factor with client id ``factor_id`` from the graph."""
+        record = self._by_id.get(factor_id)
+        if record is None:
+            raise NotFoundError(f"no factor with id {factor_id!r} in session {self.name!r}", field="id")
+        if not record.active:
+            return record.result(duplicate=True)
+        self._check_retractable(record)
+        update = _Update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], [record])
+        self._run_update(update, what=f"retraction of {factor_id!r}")
+        self._batches += 1
+        self._journal.append(update)
+        if isinstance(record.spec, LoopClosureFactor):
+            self._set_status(record, Status.RETRACTED.value, "retracted by the client")
+        else:
+            record.status, record.reason = "retracted", "retracted by the client"
+        self._mark_all_stale()
+        self._after_update()
+        return record.result()
+
+    # --------------------------------------------------------------------------------------- reads
+    def latest_pose(self, robot: str) -> tuple[PoseKey, gtsam.Pose3]:
+        state = self._robot(robot)
+        if not state.fresh:
+            state.latest_pose = self._isam.calculateEstimatePose3(state.latest_key)
+            state.fresh = True
+        return PoseKey(robot, state.latest_index), state.latest_pose
+
+    def pose(self, key: PoseKey) -> gtsam.Pose3:
+        gkey = self._existing(key)
+        if self._estimate is not None:
+            return self._estimate.atPose3(gkey)
+        return self._isam.calculateEstimatePose3(gkey)
+
+    def estimate(self) -> gtsam.Values:
+        """All values (poses and, with IMU, velocities and biases); cached until the next update."""
+        if self._estimate is None:
+            self._estimate = self._isam.calculateEstimate()
+        return self._estimate
+
+    def trajectory(self, robot: str) -> tuple[list[int], np.ndarray, list[float | None]]:
+        """``(indices, T_world_body (N,4,4), stamps)`` of ``robot`` in index order, from the cached estimate."""
+        state = self._robot(robot)
+        values = self.estimate()
+        indices = state.indices
+        keys = [self.codec.pose(PoseKey(robot, i)) for i in indices]
+        matrices = np.empty((len(keys), 4, 4))
+        for n, k in enumerate(keys):
+            matrices[n] = values.atPose3(k).matrix()
+        stamps = [self._stamps.get(k) for k in keys]
+        return indices, matrices, stamps
+
+    def marginal_covariance(self, key: PoseKey) -> np.ndarray:
+        """6x6 marginal covariance of a pose, GTSAM order [rx, ry, rz, tx, ty, tz], body frame."""
+        return self._isam.marginalCovariance(self._existing(key))
+
+    # SessionView for verifiers
+    def pose_estimate(self, gtsam_key: int) -> gtsam.Pose3:
+        if self._estimate is not None:
+            return self._estimate.atPose3(gtsam_key)
+        return self._isam.calculateEstimatePose3(gtsam_key)
+
+    def joint_marginal_covariance(self, key_a: int, key_b: int) -> np.ndarray:
+        keys = gtsam.KeyVector([key_a, key_b])
+        return self._isam.jointMarginalCovariance(keys).fullMatrix()
+
+    def accepted_candidates(self) -> list[Candidate]:
+        return [r.candidate for r in self._records if r.candidate is not None and r.active]
+
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """The active factors, as they are in iSAM2 (robust kernels included)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for record in self._active_records():
+            graph.add(record.gtsam_factor)
+        return graph
+
+    def error(self) -> float:
+        return self.graph().error(self.estimate())
+
+    def has_pose(self, key: PoseKey) -> bool:
+        return key.robot in self._robots and self.codec.pose(key) in self._known
+
+    # ------------------------------------------------------------------------------------ refinement
+    def begin_refine(self) -> RefineJob:
+        """Snapshot the graph and estimate for a batch solve that may run off the session's lock."""
+        records = self._active_records()
+        graph = gtsam.NonlinearFactorGraph()
+        for record in records:
+            graph.add(record.gtsam_factor)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.refine_max_iterations)
+        params.setRelativeErrorTol(self.config.refine_relative_tolerance)
+        params.setAbsoluteErrorTol(0.0)
+        initial = gtsam.Values(self.estimate())
+        return RefineJob(len(self._journal), self._checkpoint_id, graph, records, initial, params)
+
+    def finish_refine(self, job: RefineJob) -> RefineResult:
+        """Install a finished job as the new checkpoint (if it improved) and replay what arrived since."""
+        start = time.perf_counter()
+        stale = job.checkpoint_id != self._checkpoint_id
+        if job.result is None or stale or not job.final_error < job.initial_error:
+            return RefineResult(False, job.initial_error, job.final_error, job.iterations, job.seconds, 0.0, 0)
+        later = self._journal[job.journal_length:]
+        # What arrived during the solve (including removals of snapshot factors) replays onto the new seed.
+        self._checkpoint = (job.graph, job.result, job.records)
+        self._checkpoint_id += 1
+        self._journal = later
+        self._rebuild()
+        self._after_update()
+        return RefineResult(True, job.initial_error, job.final_error, job.iterations, job.seconds,
+                            time.perf_counter() - start, len(later))
+
+    def refine(self) -> RefineResult:
+        """Solve the whole graph in batch (Levenberg-Marquardt from the current estimate) and re-seed iSAM2."""
+        return self.finish_refine(self.begin_refine().run())
+
+    def snapshot(self) -> tuple[list[FactorRecord], gtsam.Values]:
+        """The active records and the current estimate: enough to :meth:`restore` this state."""
+        return self._active_records(), gtsam.Values(self.estimate())
+
+    # ------------------------------------------------------------------------------------- internals
+    def _robot(self, robot: str) -> _RobotState:
+        state = self._robots.get(robot)
+        if state is None:
+            raise NotFoundError(f"session {self.name!r} has no robot {robot!r}", field="robot")
+        return state
+
+    def _existing(self, key: PoseKey) -> int:
+        if not self.has_pose(key):
+            raise NotFoundError(f"session {self.name!r} has no pose {key}", field="key")
+        return self.codec.pose(key)
+
+    def _active_records(self) -> list[FactorRecord]:
+        return [r for r in self._records if r.active]
+
+    def _decide(self, plan: _BatchPlan) -> list[Decision]:
+        if not plan.candidates:
+            return []
+        decisions = self.verifier.decide(plan.candidates, self)
+        if len(decisions) != len(plan.candidates):
+            raise RuntimeError(f"verifier {self.verifier.name} returned {len(decisions)} decisions "
+                               f"for {len(plan.candidates)} candidates")
+        return decisions
+
+    def _run_update(self, update: _Update, what: str) -> None:
+        """Run one iSAM2 update; on failure restore the pre-update state (and maybe switch to QR) or raise."""
+        try:
+            self._isam_update(update)
+            return
+        except RuntimeError as exc:
+            failure = exc
+        log.warning("session %s: GTSAM failed on %s (%s); restoring", self.name, what, str(failure).strip()[:200])
+        retry = self.config.qr_fallback and self._factorization == "CHOLESKY"
+        if retry:
+            self._factorization = "QR"
+        self._rebuild()
+        if retry:
+            try:
+                self._isam_update(update)
+                log.warning("session %s: switched to QR factorisation after an indeterminate system", self.name)
+                return
+            except RuntimeError as exc:
+                failure = exc
+                self._rebuild()
+        raise OptimizationError(f"GTSAM could not solve {what}; the session is unchanged: "
+                                f"{' '.join(str(failure).split())[:300]}")
+
+    def _isam_update(self, update: _Update) -> None:
+        remove = [r.slot for r in update.removed]
+        result = self._isam.update(update.factors, update.values, remove)
+        for record, slot in zip(update.added, result.getNewFactorsIndices(), strict=True):
+            record.slot = slot
+        for record in update.removed:
+            record.slot = None
+
+    def _rebuild(self) -> None:
+        """A fresh iSAM2 from the checkpoint and the journal: the state after the last successful update."""
+        for record in self._records:
+            record.slot = None
+        self._isam = gtsam.ISAM2(self.config.isam2_params(self._factorization))
+        if self._checkpoint is not None:
+            graph, values, records = self._checkpoint
+            self._isam_update(_Update(graph, values, records))
+        for update in self._journal:
+            self._isam_update(update)
+        self._mark_all_stale()
+
+    def _commit(self, plan: _BatchPlan, update: _Update, batch: int, decisions: list[Decision]) -> None:
+        self._journal.append(update)
+        self._batches = batch
+        for record in plan.new_records:
+            self._records.append(record)
+            if record.spec.id is not None:
+                self._by_id[record.spec.id] = record
+            if record.candidate is not None:
+                self._log_decision(record)
+        for gkey in plan.new_keys:
+            self._known.add(gkey)
+        self._anchored.update(plan.new_anchors)
+        self._stamps.update(plan.new_stamps)
+        for key in plan.created:
+            state = self._robots.setdefault(key.robot, _RobotState())
+            state.indices.append(key.index)
+            if key.index > state.latest_index:
+                state.latest_index = key.index
+                state.latest_key = self.codec.pose(key)
+        for state in self._robots.values():
+            if len(state.indices) > 1 and state.indices[-1] < state.indices[-2]:
+                state.indices.sort()
+
+    def _refresh_latest(self, robots: Iterable[str]) -> dict[str, tuple[PoseKey, gtsam.Pose3]]:
+        self._mark_all_stale()
+        return {robot: self.latest_pose(robot) for robot in robots}
+
+    def _mark_all_stale(self) -> None:
+        self._estimate = None
+        for state in self._robots.values():
+            state.fresh = False
+
+    def _after_update(self) -> None:
+        self.version += 1
+        changes = self.verifier.review(self)
+        if changes:
+            self._apply_review(changes)
+
+    def _apply_review(self, changes: list[Decision]) -> None:
+        by_index = {r.index: r for r in self._records if r.candidate is not None}
+        factors = gtsam.NonlinearFactorGraph()
+        added: list[FactorRecord] = []
+        removed: list[FactorRecord] = []
+        for decision in changes:
+            record = by_index[decision.candidate.index]
+            if decision.status is Status.ACCEPTED and not record.active:
+                record.kernel = decision.kernel
+                record.gtsam_factor = closure_factor(record.candidate, decision.kernel)
+                factors.add(decision.factor)
+                added.append(record)
+            elif decision.status in (Status.RETRACTED, Status.REJECTED) and record.active:
+                removed.append(record)
+            elif decision.status is Status.PENDING and record.active:
+                removed.append(record)
+            record.status, record.reason = decision.status.value, decision.reason
+        update = _Update(factors, gtsam.Values(), added, removed)
+        self._run_update(update, what="verifier review")
+        self._journal.append(update)
+        for decision in changes:
+            self._log_decision(by_index[decision.candidate.index])
+        self._mark_all_stale()
+        self.version += 1
+
+    def _set_status(self, record: FactorRecord, status: str, reason: str) -> None:
+        record.status, record.reason = status, reason
+        self._log_decision(record)
+
+    def _log_decision(self, record: FactorRecord) -> None:
+        spec = record.spec
+        self._decisions.append(DecisionEvent(
+            record.index, spec.id, spec.from_, spec.to, spec.source, spec.score, record.status, record.reason,
+            self._batches, time.time(),
+        ))
+
+    def _check_retractable(self, record: FactorRecord) -> None:
+        """Refuse a retraction that would leave a pose without a 6-DoF path to a prior."""
+        if isinstance(record.spec, (LoopClosureFactor, PositionFactor)):
+            return
+        adjacency: dict[int, list[int]] = {}
+        anchors: set[int] = set()
+        for r in self._active_records():
+            if r is record:
+                continue
+            if isinstance(r.spec, PriorFactor):
+                anchors.add(self.codec.pose(PoseKey.parse(r.spec.key)))
+            elif isinstance(r.spec, (BetweenFactor, LoopClosureFactor)):
+                a = self.codec.pose(PoseKey.parse(r.spec.from_))
+                b = self.codec.pose(PoseKey.parse(r.spec.to))
+                adjacency.setdefault(a, []).append(b)
+                adjacency.setdefault(b, []).append(a)
+        reached = set(anchors)
+        frontier = list(anchors)
+        while frontier:
+            node = frontier.pop()
+            for other in adjacency.get(node, ()):
+                if other not in reached:
+                    reached.add(other)
+                    frontier.append(other)
+        orphans = self._known - reached
+        if orphans:
+            kind, example = self.codec.decode(min(orphans))
+            raise ConflictError(
+                f"retracting factor {record.spec.id!r} would leave {len(orphans)} pose(s) such as {example} "
+                "without a prior or a chain of relative factors to one", field="id")
+
+
+class _BatchPlan:
+    """Validates one batch against the session and turns it into GTSAM factors and initial values."""
+
+    def __init__(self, session: Session, specs: Sequence[Spec]) -> None:
+        self.s = session
+        self.specs = specs
+        self.slots: list[FactorRecord | tuple[FactorRecord, bool]] = []  # per spec: new record or (old, dup)
+        self.new_records: list[FactorRecord] = []
+        self.new_keys: dict[int, PoseKey] = {}
+        self.initial: dict[int, gtsam.Pose3] = {}
+        self.created: list[PoseKey] = []
+        self.new_anchors: set[int] = set()
+        self.new_stamps: dict[int, float] = {}
+        self.candidates: list[Candidate] = []
+        self.touched_robots: dict[str, None] = {}
+
+    # validation ------------------------------------------------------------------------------------
+    def validate(self) -> None:
+        batch_ids: dict[str, FactorRecord] = {}
+        next_index = len(self.s._records)
+        for n, spec in enumerate(self.specs):
+            where = f"factors[{n}]"
+            previous = self._previous(spec, batch_ids, where)
+            if previous is not None:
+                self.slots.append((previous, True))
+                continue
+            record = FactorRecord(next_index + len(self.new_records), spec, 0, "applied", "")
+            self._validate_one(spec, record, where)
+            self.new_records.append(record)
+            self.slots.append(record)
+            if spec.id is not None:
+                batch_ids[spec.id] = record
+
+    def _previous(self, spec: Spec, batch_ids: dict[str, FactorRecord], where: str) -> FactorRecord | None:
+        if spec.id is None:
+            return None
+        previous = self.s._by_id.get(spec.id) or batch_ids.get(spec.id)
+        if previous is not None and previous.spec.content() != spec.content():
+            raise ConflictError(
+                f"factor id {spec.id!r} was already used for a different factor (a retry must resend the same "
+                "content; use a new id for a new factor)", field=f"{where}.id")
+        return previous
+
+    def _key(self, text: str, field: str) -> tuple[PoseKey, int]:
+        memo = self.s._key_memo.get(text)
+        if memo is None:
+            key = PoseKey.parse(text, field)
+            memo = (key, self.s.codec.pose(key))
+            if len(self.s._key_memo) < 1_000_000:
+                self.s._key_memo[text] = memo
+        return memo
+
+    def _exists(self, gkey: int) -> bool:
+        return gkey in self.s._known or gkey in self.new_keys
+
+    def _current(self, gkey: int) -> gtsam.Pose3:
+        if gkey in self.initial:
+            return self.initial[gkey]
+        for state in self.s._robots.values():
+            if state.latest_key == gkey and state.fresh:
+                return state.latest_pose
+        return self.s.pose_estimate(gkey)
+
+    def _create(self, key: PoseKey, gkey: int, value: gtsam.Pose3) -> None:
+        self.new_keys[gkey] = key
+        self.initial[gkey] = value
+        self.created.append(key)
+
+    def _validate_one(self, spec: Spec, record: FactorRecord, where: str) -> None:
+        if isinstance(spec, ImuFactor):
+            raise InputError("imu factors are validated but their preintegration is not available in this "
+                             "version; send the motion as a between factor", field=f"{where}.type")
+        if isinstance(spec, PriorFactor):
+            key, gkey = self._key(spec.key, f"{where}.key")
+            if not self._exists(gkey):
+                self._create(key, gkey, spec.T_world_body)
+            self.new_anchors.add(gkey)
+            record.gtsam_factor = gtsam.PriorFactorPose3(gkey, spec.T_world_body, spec.noise_model)
+            self._touch(key)
+        elif isinstance(spec, PositionFactor):
+            key, gkey = self._key(spec.key, f"{where}.key")
+            self._require(gkey, key, f"{where}.key", "a position fix")
+            record.gtsam_factor = gtsam.GPSFactor(gkey, np.asarray(spec.position, dtype=float), spec.noise_model)
+            self._touch(key)
+        else:
+            self._validate_relative(spec, record, where)
+        self._take_stamps(spec, where)
+
+    def _validate_relative(self, spec: BetweenFactor | LoopClosureFactor, record: FactorRecord, where: str) -> None:
+        key_a, ga = self._key(spec.from_, f"{where}.from")
+        key_b, gb = self._key(spec.to, f"{where}.to")
+        if isinstance(spec, LoopClosureFactor):
+            self._require(ga, key_a, f"{where}.from", "a loop closure")
+            self._require(gb, key_b, f"{where}.to", "a loop closure")
+            record.candidate = Candidate(record.index, spec, ga, gb, spec.T_from_to, spec.noise_model)
+            self.candidates.append(record.candidate)
+        else:
+            has_a, has_b = self._exists(ga), self._exists(gb)
+            if not has_a and not has_b:
+                raise NotAnchoredError(
+                    f"neither {key_a} nor {key_b} exists: a robot's first pose must be anchored by a prior or "
+                    "connected by a between factor to an existing pose", field=f"{where}.from")
+            if not has_b:
+                self._create(key_b, gb, self._current(ga).compose(spec.T_from_to))
+            elif not has_a:
+                self._create(key_a, ga, self._current(gb).compose(spec.T_from_to.inverse()))
+            record.gtsam_factor = gtsam.BetweenFactorPose3(ga, gb, spec.T_from_to, spec.noise_model)
+        self._touch(key_a)
+        self._touch(key_b)
+
+    def _require(self, gkey: int, key: PoseKey, field: str, what: str) -> None:
+        if not self._exists(gkey):
+            raise UnknownKeyError(
+                f"{what} needs existing poses: {key} neither exists nor is created earlier in this batch",
+                field=field)
+
+    def _touch(self, key: PoseKey) -> None:
+        self.touched_robots[key.robot] = None
+
+    def _take_stamps(self, spec: Spec, where: str) -> None:
+        for text, stamp in spec.stamps().items():
+            gkey = self.s.codec.pose(PoseKey.parse(text))
+            known = self.s._stamps.get(gkey, self.new_stamps.get(gkey))
+            if known is not None and known != stamp:
+                raise InputError(f"pose {text} already has stamp {known!r}, this factor says {stamp!r}",
+                                 field=f"{where}.stamp")
+            self.new_stamps[gkey] = stamp
+
+    # building --------------------------------------------------------------------------------------
+    def build(self, batch: int, decisions: list[Decision]) -> _Update:
+        by_index = {d.candidate.index: d for d in decisions}
+        factors = gtsam.NonlinearFactorGraph()
+        entering: list[FactorRecord] = []
+        for record in self.new_records:
+            record.batch = batch
+            decision = by_index.get(record.index)
+            if decision is not None:
+                record.status, record.reason = decision.status.value, decision.reason
+                if decision.status is not Status.ACCEPTED:
+                    continue
+                record.kernel = decision.kernel
+                record.gtsam_factor = closure_factor(record.candidate, decision.kernel)
+            factors.add(record.gtsam_factor)
+            entering.append(record)
+        values = gtsam.Values()
+        for gkey, pose in self.initial.items():
+            values.insert(gkey, pose)
+        return _Update(factors, values, entering)
+
+    def results(self) -> list[FactorResult]:
+        out = []
+        for slot in self.slots:
+            if isinstance(slot, tuple):
+                out.append(slot[0].result(duplicate=True))
+            else:
+                out.append(slot.result())
+        return out

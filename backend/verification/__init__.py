@@ -1,0 +1,6 @@
+"""Loop-closure verification: the contract the session calls, and the verifiers that implement it."""
+
+from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
+from backend.verification.robust import RobustKernelVerifier, closure_factor, make_kernel
+
+__all__ = ["Candidate", "Decision", "SessionView", "Status", "Verifier", "RobustKernelVerifier", "closure_factor", "make_kernel"]
