@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -161,13 +161,26 @@ class RefineJob:
     iterations: int = 0
     seconds: float = 0.0
 
-    def run(self) -> RefineJob:
+    def run(self, should_stop: Callable[[], bool] | None = None) -> RefineJob:
+        """Levenberg-Marquardt to convergence; ``should_stop`` is polled between iterations and abandons the
+        solve (``result`` stays None) when it returns True, so a waiting writer never waits long."""
         start = time.perf_counter()
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, self.initial, self.params)
-        self.result = optimizer.optimize()
+        self.initial_error = error = optimizer.error()
+        p = self.params
+        for _ in range(p.getMaxIterations()):
+            if should_stop is not None and should_stop():
+                self.seconds = time.perf_counter() - start
+                return self
+            optimizer.iterate()
+            new_error = optimizer.error()
+            if gtsam.checkConvergence(p.getRelativeErrorTol(), p.getAbsoluteErrorTol(), p.getErrorTol(),
+                                      error, new_error):
+                break
+            error = new_error
+        self.result = optimizer.values()
         self.iterations = optimizer.iterations()
-        self.initial_error = self.graph.error(self.initial)
-        self.final_error = self.graph.error(self.result)
+        self.final_error = optimizer.error()
         self.seconds = time.perf_counter() - start
         return self
 
@@ -215,6 +228,7 @@ class Session:
         self._decisions: list[DecisionEvent] = []
         self._batches = 0
         self._key_memo: dict[str, tuple[PoseKey, int]] = {}
+        self._arrays: tuple[int, dict] | None = None
         self._estimate: gtsam.Values | None = None
         self.version = 0  # bumps on every change of the estimate
 
@@ -304,6 +318,28 @@ class Session:
             self._estimate = self._isam.calculateEstimate()
         return self._estimate
 
+    def trajectory_arrays(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per robot ``(indices, T_world_body rows (N,12: R row-major, t), stamps (NaN if none))``.
+
+        One vectorised extraction for all robots: pose keys sort by robot slot, then index, so each robot's
+        poses are one contiguous block of ``extractPose3``'s rows."""
+        if self._arrays is not None and self._arrays[0] == self.version:
+            return self._arrays[1]
+        rows = gtsam.utilities.extractPose3(self.estimate())
+        out = {}
+        offset = 0
+        for robot in self.codec._robots:
+            state = self._robots.get(robot)
+            if state is None:
+                continue
+            indices = np.asarray(state.indices, dtype=np.int64)
+            keys = [self.codec.pose(PoseKey(robot, int(i))) for i in indices]
+            stamps = np.array([self._stamps.get(k, np.nan) for k in keys], dtype=float)
+            out[robot] = (indices, rows[offset:offset + len(indices)], stamps)
+            offset += len(indices)
+        self._arrays = (self.version, out)
+        return out
+
     def trajectory(self, robot: str) -> tuple[list[int], np.ndarray, list[float | None]]:
         """``(indices, T_world_body (N,4,4), stamps)`` of ``robot`` in index order, from the cached estimate."""
         state = self._robot(robot)
@@ -360,8 +396,11 @@ class Session:
         initial = gtsam.Values(self.estimate())
         return RefineJob(len(self._journal), self._checkpoint_id, graph, records, initial, params)
 
-    def finish_refine(self, job: RefineJob) -> RefineResult:
-        """Install a finished job as the new checkpoint (if it improved) and replay what arrived since."""
+    def finish_refine(self, job: RefineJob, on_installed: Callable[[], None] | None = None) -> RefineResult:
+        """Install a finished job as the new checkpoint (if it improved) and replay what arrived since.
+
+        ``on_installed`` runs right after the new seed is in place, before the verifier's review: the moment
+        :meth:`export_state` describes (the durable log checkpoints there)."""
         start = time.perf_counter()
         stale = job.checkpoint_id != self._checkpoint_id
         if job.result is None or stale or not job.final_error < job.initial_error:
@@ -372,6 +411,8 @@ class Session:
         self._checkpoint_id += 1
         self._journal = later
         self._rebuild()
+        if on_installed is not None:
+            on_installed()
         self._after_update()
         return RefineResult(True, job.initial_error, job.final_error, job.iterations, job.seconds,
                             time.perf_counter() - start, len(later))
@@ -380,9 +421,97 @@ class Session:
         """Solve the whole graph in batch (Levenberg-Marquardt from the current estimate) and re-seed iSAM2."""
         return self.finish_refine(self.begin_refine().run())
 
-    def snapshot(self) -> tuple[list[FactorRecord], gtsam.Values]:
-        """The active records and the current estimate: enough to :meth:`restore` this state."""
-        return self._active_records(), gtsam.Values(self.estimate())
+    def checkpoint(self, on_installed: Callable[[], None] | None = None) -> RefineResult:
+        """Re-seed iSAM2 at the current estimate (a refine without the solve): bounds replay and restart."""
+        job = self.begin_refine()
+        job.result, job.initial_error = job.initial, 0.0
+        job.final_error = -1.0  # force installation
+        return self.finish_refine(job, on_installed)
+
+    @property
+    def checkpoint_id(self) -> int:
+        return self._checkpoint_id
+
+    @property
+    def journal_length(self) -> int:
+        return len(self._journal)
+
+    # ------------------------------------------------------------------------------------ persistence
+    def export_state(self) -> dict:
+        """Everything but iSAM2, as plain data, valid right after a checkpoint (empty journal).
+
+        :meth:`from_state` rebuilds an identical smoother from it: the same factors in the same order seeded
+        with the same values, which is exactly what the live session holds after installing the checkpoint.
+        """
+        if self._journal or self._checkpoint is None:
+            raise RuntimeError("export_state needs a fresh checkpoint (call checkpoint() or refine() first)")
+        _, values, records = self._checkpoint
+        keys = list(values.keys())
+        return {
+            "format": 1,
+            "name": self.name,
+            "config": self.config.model_dump(),
+            "factorization": self._factorization,
+            "robots": self.codec._robots[:],
+            "batches": self._batches,
+            "version": self.version,
+            "checkpoint_id": self._checkpoint_id,
+            "records": [
+                (r.index, r.batch, r.spec.model_dump(mode="json", by_alias=True, exclude_none=True), r.status,
+                 r.reason, None if r.kernel is None else r.kernel.model_dump(), r.active)
+                for r in self._records
+            ],
+            "seed_records": [r.index for r in records],
+            "seed_keys": np.array(keys, dtype=np.uint64),
+            "seed_poses": gtsam.utilities.extractPose3(values).reshape(-1, 12) if keys else np.zeros((0, 12)),
+            "decisions": [tuple(vars(d).values()) for d in self._decisions],
+            "stamps": dict(self._stamps),
+            "robot_indices": {name: state.indices[:] for name, state in self._robots.items()},
+        }
+
+    @classmethod
+    def from_state(cls, state: dict, verifier: Verifier | None = None) -> Session:
+        """The session :meth:`export_state` described, with an identical iSAM2."""
+        from backend.replay import parse_factors
+
+        session = cls(state["name"], SessionConfig(**state["config"]), verifier)
+        session._factorization = state["factorization"]
+        for robot in state["robots"]:
+            session.codec.slot(robot)
+        specs = parse_factors([row[2] for row in state["records"]])
+        for (index, batch, _, status, reason, kernel, _active), spec in zip(state["records"], specs, strict=True):
+            record = FactorRecord(index, spec, batch, status, reason)
+            plan_key = _BatchPlan(session, [])
+            plan_key.describe(spec, record)
+            if kernel is not None:
+                record.kernel = RobustKernel(**kernel)
+                record.gtsam_factor = closure_factor(record.candidate, record.kernel)
+            session._records.append(record)
+            if spec.id is not None:
+                session._by_id[spec.id] = record
+        for robot, indices in state["robot_indices"].items():
+            robot_state = session._robots[robot] = _RobotState(indices=list(indices))
+            robot_state.latest_index = max(indices)
+            robot_state.latest_key = session.codec.pose(PoseKey(robot, robot_state.latest_index))
+            session._known.update(session.codec.pose(PoseKey(robot, i)) for i in indices)
+        session._anchored = {session.codec.pose(PoseKey.parse(r.spec.key)) for r in session._records
+                             if isinstance(r.spec, PriorFactor)}
+        session._stamps = dict(state["stamps"])
+        session._decisions = [DecisionEvent(*row) for row in state["decisions"]]
+        session._batches = state["batches"]
+        seed = [session._records[i] for i in state["seed_records"]]
+        graph = gtsam.NonlinearFactorGraph()
+        for record in seed:
+            graph.add(record.gtsam_factor)
+        values = gtsam.Values()
+        for key, row in zip(state["seed_keys"].tolist(), state["seed_poses"], strict=True):
+            values.insert(int(key), _pose_from_row(row))
+        session._checkpoint = (graph, values, seed)
+        session._checkpoint_id = state["checkpoint_id"]
+        session._rebuild()
+        session.version = state["version"]
+        session._after_update()  # the review the live session ran right after installing this checkpoint
+        return session
 
     # ------------------------------------------------------------------------------------- internals
     def _robot(self, robot: str) -> _RobotState:
@@ -557,6 +686,11 @@ class Session:
                 "without a prior or a chain of relative factors to one", field="id")
 
 
+def _pose_from_row(row: np.ndarray) -> gtsam.Pose3:
+    """A Pose3 from ``gtsam.utilities.extractPose3``'s 12 numbers (R row-major, then t): bit-exact."""
+    return gtsam.Pose3(gtsam.Rot3(np.asarray(row[:9]).reshape(3, 3)), np.asarray(row[9:12]))
+
+
 class _BatchPlan:
     """Validates one batch against the session and turns it into GTSAM factors and initial values."""
 
@@ -624,6 +758,21 @@ class _BatchPlan:
         self.new_keys[gkey] = key
         self.initial[gkey] = value
         self.created.append(key)
+
+    def describe(self, spec: Spec, record: FactorRecord) -> None:
+        """The GTSAM factor (or candidate) of a spec already known to be valid, for restoring a session."""
+        if isinstance(spec, PriorFactor):
+            record.gtsam_factor = gtsam.PriorFactorPose3(self._key(spec.key, "key")[1], spec.T_world_body,
+                                                         spec.noise_model)
+        elif isinstance(spec, PositionFactor):
+            record.gtsam_factor = gtsam.GPSFactor(self._key(spec.key, "key")[1],
+                                                  np.asarray(spec.position, dtype=float), spec.noise_model)
+        else:
+            ga, gb = self._key(spec.from_, "from")[1], self._key(spec.to, "to")[1]
+            if isinstance(spec, LoopClosureFactor):
+                record.candidate = Candidate(record.index, spec, ga, gb, spec.T_from_to, spec.noise_model)
+            else:
+                record.gtsam_factor = gtsam.BetweenFactorPose3(ga, gb, spec.T_from_to, spec.noise_model)
 
     def _validate_one(self, spec: Spec, record: FactorRecord, where: str) -> None:
         if isinstance(spec, ImuFactor):

@@ -1,0 +1,238 @@
+"""The session host: one process per session, owning its :class:`Session` and :class:`FactorLog`.
+
+GTSAM's Python bindings hold the GIL for the whole of every call (measured: a second thread advanced twice
+during a 0.28 s solve), so threads cannot keep readers or other sessions moving while a session optimises.
+Each session therefore lives in a process of its own; the service talks to it over a pipe. Requests are
+served one at a time, in order; when no request has arrived for ``idle_refine_s`` the host refines the map
+(Levenberg-Marquardt, abandoned between iterations as soon as a request arrives) and checkpoints the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing.connection
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from backend.conventions import PoseKey, pose_to_t_q
+from backend.errors import InputError, PosegraphError, StorageError
+from backend.replay import parse_factors
+from backend.session import BatchResult, Session, SessionConfig
+from backend.storage import FactorLog, session_log_path
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HostConfig:
+    """How a session host behaves between requests."""
+
+    idle_refine_s: float = 0.5  # refine once no request arrived for this long (0 disables)
+    checkpoint_every: int = 2000  # re-seed and checkpoint after this many logged batches without one
+    durable: bool = True
+
+
+def error_payload(exc: BaseException) -> dict:
+    if isinstance(exc, PosegraphError):
+        return {"type": type(exc).__name__, "code": exc.code, "message": exc.message, "field": exc.field}
+    if isinstance(exc, ValidationError):
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first.get("loc", ()))
+        return {"type": "InputError", "code": "invalid_input", "message": first.get("msg", str(exc)), "field": field}
+    return {"type": "InternalError", "code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
+            "field": None, "traceback": traceback.format_exc()}
+
+
+def pose_payload(key: PoseKey, pose, stamp: float | None) -> dict:
+    t, q = pose_to_t_q(pose)
+    return {"key": str(key), "t": t, "q_wxyz": q, "stamp": stamp}
+
+
+class SessionHost:
+    """The request handlers of one session; :func:`host_main` runs them in a loop."""
+
+    def __init__(self, name: str, data_dir: Path | None, config: SessionConfig | None, host: HostConfig) -> None:
+        self.name = name
+        self.host = host
+        self.log: FactorLog | None = None
+        self.batches_since_checkpoint = 0
+        self.refined_version = -1
+        self.restore_s = 0.0
+        start = time.perf_counter()
+        if data_dir is not None and host.durable:
+            path = session_log_path(data_dir, name)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.log = FactorLog(path)
+            meta = self.log.meta()
+            if "config" in meta:
+                config = SessionConfig(**meta["config"])
+            else:
+                config = config or SessionConfig()
+                self.log.set_meta(name=name, config=config.model_dump(), created=time.time(), format=1)
+        self.session = self._restore(config or SessionConfig())
+        self.restore_s = time.perf_counter() - start
+
+    def _restore(self, config: SessionConfig) -> Session:
+        if self.log is None:
+            return Session(self.name, config)
+        checkpoint, entries = self.log.replay_plan()
+        session = Session.from_state(checkpoint.payload) if checkpoint else Session(self.name, config)
+        replayed = 0
+        for entry in entries:
+            try:
+                if entry.kind == "batch":
+                    session.apply(parse_factors(entry.payload))
+                else:
+                    session.retract(entry.payload)
+                replayed += 1
+            except PosegraphError as exc:  # only acknowledged (hence valid) entries are logged
+                log.error("session %s: log entry %d no longer applies (%s); skipped", self.name, entry.seq, exc)
+        self.batches_since_checkpoint = replayed
+        self.refined_version = session.version if checkpoint and not replayed else -1
+        return session
+
+    # ------------------------------------------------------------------------------------- handlers
+    def apply(self, factors: list[dict]) -> dict:
+        specs = parse_factors(factors)
+        result = self.session.apply(specs)
+        if self.log is not None and any(not f.duplicate for f in result.factors):
+            self._durably(lambda: self.log.append_batch(factors))
+            self.batches_since_checkpoint += 1
+            if self.batches_since_checkpoint >= self.host.checkpoint_every:
+                self._checkpoint()
+        return self._batch_payload(result)
+
+    def retract(self, factor_id: str) -> dict:
+        result = self.session.retract(factor_id)
+        if self.log is not None and not result.duplicate:
+            self._durably(lambda: self.log.append_retract(factor_id))
+            self.batches_since_checkpoint += 1
+        return {"factor": asdict(result), "version": self.session.version}
+
+    def _durably(self, append) -> None:
+        """Commit to the log; if that fails, the session goes back to what the log says (nothing unacked)."""
+        try:
+            append()
+        except StorageError:
+            self.session = self._restore(self.session.config)
+            raise
+
+    def _checkpoint(self) -> None:
+        self.session.checkpoint(on_installed=self._write_checkpoint)
+
+    def _write_checkpoint(self) -> None:
+        if self.log is not None:
+            self._durably(lambda: self.log.append_checkpoint(self.session.export_state()))
+        self.batches_since_checkpoint = 0
+
+    def _batch_payload(self, result: BatchResult) -> dict:
+        return {
+            "batch": result.batch,
+            "version": self.session.version,
+            "factors": [asdict(f) for f in result.factors],
+            "latest": {robot: pose_payload(key, pose, self.session.stamp(key))
+                       for robot, (key, pose) in result.latest.items()},
+            "created": [str(k) for k in result.created],
+            "update_ms": result.update_s * 1e3,
+        }
+
+    def trajectory(self, robot: str | None = None) -> dict:
+        arrays = self.session.trajectory_arrays()
+        if robot is not None:
+            if robot not in arrays:
+                self.session.latest_pose(robot)  # raises NotFoundError naming the robot
+            arrays = {robot: arrays[robot]}
+        return {"version": self.session.version, "robots": arrays}
+
+    def pose(self, key: str) -> dict:
+        pose_key = PoseKey.parse(key, "key")
+        pose = self.session.pose(pose_key)
+        payload = pose_payload(pose_key, pose, self.session.stamp(pose_key))
+        payload["covariance"] = np.asarray(self.session.marginal_covariance(pose_key)).tolist()
+        payload["version"] = self.session.version
+        return payload
+
+    def decisions(self, since: int = 0) -> dict:
+        events = self.session.decisions[since:]
+        return {"next": since + len(events), "decisions": [asdict(e) for e in events]}
+
+    def info(self) -> dict:
+        s = self.session
+        return {
+            "name": s.name, "robots": s.robots, "poses": s.num_poses, "factors": s.num_factors,
+            "batches": s._batches, "version": s.version, "factorization": s.factorization,
+            "verifier": s.verifier.name, "restore_s": self.restore_s, "durable": self.log is not None,
+            "log_entries": self.log.count() if self.log is not None else 0, "config": s.config.model_dump(),
+        }
+
+    def refine(self, should_stop=None) -> dict:
+        job = self.session.begin_refine()
+        job.run(should_stop)
+        if job.result is None:
+            return {"installed": False, "reason": "interrupted by a request"}
+        result = self.session.finish_refine(job, on_installed=self._write_checkpoint)
+        self.refined_version = self.session.version
+        return asdict(result)
+
+    def export_graph(self) -> dict:
+        """The active factors as specs, for ``posegraphd export --format g2o``."""
+        return {"factors": [r.spec.model_dump(mode="json", by_alias=True, exclude_none=True)
+                            for r in self.session.records if r.active]}
+
+    def idle(self, conn: multiprocessing.connection.Connection) -> None:
+        """Refine while nobody is waiting; the result is kept only if no request interrupted it."""
+        if self.host.idle_refine_s <= 0 or self.refined_version == self.session.version:
+            return
+        if self.session.num_poses < 2:
+            self.refined_version = self.session.version
+            return
+        outcome = self.refine(should_stop=conn.poll)
+        if outcome.get("installed") is False and outcome.get("reason") != "interrupted by a request":
+            self.refined_version = self.session.version  # nothing to gain until the graph changes
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
+
+HANDLERS = ("apply", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
+
+
+def host_main(name: str, data_dir: str | None, config: dict | None, host: dict,
+              conn: multiprocessing.connection.Connection) -> None:
+    """Process entry point: restore the session, report readiness, then serve requests until ``stop``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        session_host = SessionHost(name, Path(data_dir) if data_dir else None,
+                                   SessionConfig(**config) if config else None, HostConfig(**host))
+    except BaseException as exc:  # noqa: BLE001 - report any start-up failure to the parent
+        conn.send({"ok": False, "error": error_payload(exc)})
+        return
+    conn.send({"ok": True, "value": session_host.info()})
+    host_config = session_host.host
+    while True:
+        timeout = host_config.idle_refine_s if host_config.idle_refine_s > 0 else None
+        if not conn.poll(timeout):
+            session_host.idle(conn)
+            continue
+        try:
+            request = conn.recv()
+        except EOFError:
+            break
+        op = request.get("op")
+        if op == "stop":
+            conn.send({"ok": True, "value": None})
+            break
+        try:
+            if op not in HANDLERS:
+                raise InputError(f"unknown operation {op!r}")
+            value = getattr(session_host, op)(**request.get("args", {}))
+            conn.send({"ok": True, "value": value})
+        except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller, the host lives on
+            conn.send({"ok": False, "error": error_payload(exc)})
+    session_host.close()
