@@ -90,6 +90,9 @@ def load_graph(name_or_path: str) -> PoseGraph:
     if name_or_path in _entries():
         e = entry(name_or_path)
         return read_graph(e.local_path(), name=e.name)
+    if not Path(name_or_path).is_file():
+        raise NotFoundError(f"{name_or_path!r} is neither a catalogue dataset ({', '.join(sorted(entries('posegraph')))})"
+                            " nor a pose-graph file")
     return read_graph(name_or_path)
 
 

@@ -16,7 +16,6 @@ import gtsam
 import numpy as np
 
 from backend.errors import InputError
-from backend.io.graphs import PLANAR_OUT_OF_PLANE_SIGMA
 
 #: A quaternion further than this from unit norm is rejected rather than normalised.
 QUAT_NORM_TOLERANCE = 1e-6
@@ -29,7 +28,8 @@ ROS_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 PLANAR_TO_GTSAM = np.array([3, 4, 2])
 
 ROBOT_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-KEY_PATTERN = re.compile(r"^([A-Za-z0-9_.-]{1,64})/(0|[1-9][0-9]{0,11})$")
+# 13 digits: indices up to KeyCodec.MAX_INDEX (2^40 - 1 = 1,099,511,627,775); larger ones fail in the codec.
+KEY_PATTERN = re.compile(r"^([A-Za-z0-9_.-]{1,64})/(0|[1-9][0-9]{0,12})$")
 
 
 # ----------------------------------------------------------------------------------------------- keys
@@ -42,7 +42,7 @@ class PoseKey:
 
     @classmethod
     def parse(cls, text: str, field: str | None = None) -> PoseKey:
-        match = KEY_PATTERN.match(text) if isinstance(text, str) else None
+        match = KEY_PATTERN.fullmatch(text) if isinstance(text, str) else None
         if match is None:
             raise InputError(
                 f"pose keys look like '<robot>/<index>' with robot matching [A-Za-z0-9_.-]{{1,64}} and a "
@@ -194,11 +194,16 @@ def gtsam_to_ros(cov: np.ndarray) -> np.ndarray:
 
 
 def lift_planar_covariance(cov_xyt: np.ndarray) -> np.ndarray:
-    """A 3x3 covariance in (x, y, theta) order lifted to 6x6 GTSAM order with tight out-of-plane sigmas."""
+    """A 3x3 covariance in (x, y, theta) order lifted to 6x6 GTSAM order.
+
+    Roll, pitch and z get the smallest eigenvalue of the planar covariance: as certain as the most certain
+    in-plane direction (the same rule as :func:`backend.io.graphs.lift_planar_information`).
+    """
     out = np.zeros((6, 6))
     out[np.ix_(PLANAR_TO_GTSAM, PLANAR_TO_GTSAM)] = cov_xyt
+    tight = float(np.linalg.eigvalsh(0.5 * (cov_xyt + cov_xyt.T))[0])
     for axis in (0, 1, 5):
-        out[axis, axis] = PLANAR_OUT_OF_PLANE_SIGMA**2
+        out[axis, axis] = tight
     return out
 
 

@@ -2,7 +2,8 @@
 
 The stream is in wire format (the dicts a client POSTs), one batch per pose in index order: the batch that adds
 pose ``k`` carries every edge whose later endpoint is ``k``. The edge joining ``k`` to ``k-1`` (else the first edge
-to an earlier pose) is the ``between`` that creates ``k``; every other edge is a ``loop_closure`` candidate.
+to an earlier pose) is the ``between`` that creates ``k`` and comes first; every other edge is a
+``loop_closure`` candidate.
 The same stream feeds an in-process :class:`~backend.session.Session` and the HTTP client, so both replay
 identically.
 """
@@ -60,6 +61,8 @@ def graph_stream(graph: PoseGraph, robot: str = "r", with_ids: bool = True) -> I
             })
         edges = by_later.get(k, [])
         creator = _creator(k, edges)
+        # The edge that creates pose k goes first: the batch's other factors may need the pose to exist.
+        edges.sort(key=lambda item: item[0] != creator)
         for n, edge in edges:
             kind = "between" if n == creator else "loop_closure"
             factor = {
@@ -144,3 +147,69 @@ def session_values(session, graph: PoseGraph, robot: str) -> gtsam.Values:
 
 def positions(values: gtsam.Values, keys: list[int]) -> np.ndarray:
     return np.array([values.atPose3(k).translation() for k in keys])
+
+
+@dataclass
+class ReplayReport:
+    """What ``posegraphd replay`` writes as its JSON summary. Errors are the dataset graph's own (Gaussian)."""
+
+    dataset: str
+    poses: int
+    factors: int
+    stream_s: float
+    refine_s: float
+    final_error: float
+    stream_error: float
+    batch_lm_error: float
+    error_ratio: float
+    ate_rmse_m: float | None = None
+    through: str = "in-process"
+    factorization: str | None = None
+
+
+def score(graph: PoseGraph, poses: dict[int, gtsam.Pose3], ground_truth: dict[int, gtsam.Pose3] | None
+          ) -> tuple[float, float, float | None]:
+    """``(error, batch_lm_error, ate_rmse_m)`` of estimated ``poses`` (by graph index) on ``graph``."""
+    from backend.evaluation import ate
+    from backend.io.trajectory import Trajectory
+
+    key = lambda i: gtsam.symbol("x", i)  # noqa: E731
+    values = gtsam.Values()
+    for i, pose in poses.items():
+        values.insert(key(i), pose)
+    error = dataset_graph(graph, key).error(values)
+    lm_error = batch_lm(graph, key).error
+    ate_rmse = None
+    if ground_truth:
+        common = [i for i in sorted(poses) if i in ground_truth]
+        est = Trajectory.from_matrices(np.array([poses[i].matrix() for i in common]))
+        ref = Trajectory.from_matrices(np.array([ground_truth[i].matrix() for i in common]))
+        ate_rmse = ate(est, ref, align="se3").rmse
+    return error, lm_error, ate_rmse
+
+
+def replay_in_process(graph: PoseGraph, session, robot: str = "r", refine: bool = True,
+                      progress: Callable[[int], None] | None = None,
+                      ground_truth: dict[int, gtsam.Pose3] | None = None) -> ReplayReport:
+    """Stream ``graph`` into ``session`` one pose at a time, refine, and score the result."""
+    import time
+
+    start = time.perf_counter()
+    n_factors = 0
+    for batch in graph_stream(graph, robot):
+        session.apply(parse_factors(batch.factors))
+        n_factors += len(batch.factors)
+        if progress is not None:
+            progress(1)
+    stream_s = time.perf_counter() - start
+    key = lambda i: session.codec.pose(PoseKey(robot, i))  # noqa: E731
+    stream_error = dataset_graph(graph, key).error(session.estimate())
+    start = time.perf_counter()
+    if refine:
+        session.refine()
+    refine_s = time.perf_counter() - start
+    estimate = session.estimate()
+    poses = {i: estimate.atPose3(key(i)) for i in graph.indices}
+    error, lm_error, ate_rmse = score(graph, poses, ground_truth)
+    return ReplayReport(graph.name, len(graph), n_factors, stream_s, refine_s, error, stream_error, lm_error,
+                        error / lm_error, ate_rmse, "in-process", session.factorization)

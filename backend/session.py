@@ -54,8 +54,11 @@ class SessionConfig(BaseModel):
         default="CHOLESKY", description="Cholesky is ~2x faster; QR survives nearly singular information."
     )
     qr_fallback: bool = Field(
-        default=True, description="On an indeterminate system under Cholesky, rebuild with QR and retry the batch."
+        default=True, description="Use QR where Cholesky cannot solve (and for a while after repeated failures)."
     )
+    qr_window: int = Field(
+        default=500, ge=0, description="A second Cholesky failure within this many batches switches to QR until "
+        "the next checkpoint (refine or periodic re-seed).")
     relinearize_threshold: float = Field(default=0.1, gt=0)
     relinearize_skip: int = Field(default=10, ge=1)
     refine_max_iterations: int = Field(default=100, ge=1)
@@ -228,6 +231,8 @@ class Session:
         self._decisions: list[DecisionEvent] = []
         self._batches = 0
         self._key_memo: dict[str, tuple[PoseKey, int]] = {}
+        self._last_failure_batch = -(1 << 62)
+        self._qr_until_checkpoint = False
         self._arrays: tuple[int, dict] | None = None
         self._estimate: gtsam.Values | None = None
         self.version = 0  # bumps on every change of the estimate
@@ -410,7 +415,13 @@ class Session:
         self._checkpoint = (job.graph, job.result, job.records)
         self._checkpoint_id += 1
         self._journal = later
-        self._rebuild()
+        self._qr_until_checkpoint = False  # a fresh seed gets Cholesky again
+        self._factorization = self.config.factorization
+        try:
+            self._rebuild()
+        except RuntimeError:
+            self._factorization = "QR"
+            self._rebuild()
         if on_installed is not None:
             on_installed()
         self._after_update()
@@ -538,27 +549,90 @@ class Session:
         return decisions
 
     def _run_update(self, update: _Update, what: str) -> None:
-        """Run one iSAM2 update; on failure restore the pre-update state (and maybe switch to QR) or raise."""
+        """Run one iSAM2 update. If GTSAM throws (an indeterminate system: incremental relinearisation can leave
+        Pose3 factors linearised far from their fit, where the Logmap Jacobian degenerates), solve the session's
+        own factor list plus the update's factors with Levenberg-Marquardt (its damping keeps the system
+        positive definite) from the failed smoother's linearisation point, and re-seed a fresh smoother there
+        (Cholesky first, QR if that fails too). Re-seeding at the unsolved point was measured to fail again
+        within a few updates on w10000 (49 times by pose 5,066); the solved estimate is consistent.
+        If nothing solves, re-seed without the update's factors and raise: the session keeps every earlier
+        factor and is never left broken."""
         try:
             self._isam_update(update)
             return
         except RuntimeError as exc:
             failure = exc
-        log.warning("session %s: GTSAM failed on %s (%s); restoring", self.name, what, str(failure).strip()[:200])
-        retry = self.config.qr_fallback and self._factorization == "CHOLESKY"
-        if retry:
-            self._factorization = "QR"
-        self._rebuild()
-        if retry:
+        log.warning("session %s: GTSAM failed on %s (%s); re-seeding", self.name, what,
+                    " ".join(str(failure).split())[:160])
+        theta = gtsam.Values(self._isam.getLinearizationPoint())
+        for key in update.values.keys():
+            if not theta.exists(key):
+                theta.insert(key, update.values.atPose3(key))
+        gone = {id(r) for r in update.removed}
+        previous = self._active_records()
+        before = [r for r in previous if id(r) not in gone]
+        self._escalate_after_failure()
+        try:
+            self._reseed(before + list(update.added), theta, solve=True)
+            for record in update.removed:
+                record.slot = None
+            return
+        except RuntimeError as exc:
+            failure = exc
+        for key in update.values.keys():
+            theta.erase(key)
+        self._reseed(previous, theta, solve=True)
+        raise OptimizationError(f"GTSAM could not solve {what}; the session keeps its earlier state: "
+                                f"{' '.join(str(failure).split())[:300]}")
+
+    def _escalate_after_failure(self) -> None:
+        """Count Cholesky failures; a second one within ``qr_window`` updates of the first keeps the session on
+        QR until its next checkpoint. Measured on w10000 lifted to Pose3: incremental Cholesky fails at pose
+        4110 and again within a few updates after every re-seed, where QR streams on (3.5x slower)."""
+        if self._factorization == "CHOLESKY" and self._batches - self._last_failure_batch <= self.config.qr_window:
+            self._qr_until_checkpoint = self.config.qr_fallback
+        self._last_failure_batch = self._batches
+
+    def _preferred_factorization(self) -> str:
+        return "QR" if self._qr_until_checkpoint else self.config.factorization
+
+    def _reseed(self, records: list[FactorRecord], values: gtsam.Values, solve: bool = False) -> None:
+        """A fresh iSAM2 holding ``records`` linearised at ``values`` (first solved with Levenberg-Marquardt if
+        ``solve``), installed as the new checkpoint.
+
+        Tries the configured factorisation first and QR second (if allowed), so a session that needed QR once
+        goes back to the faster Cholesky at its next re-seed."""
+        graph = gtsam.NonlinearFactorGraph()
+        for record in records:
+            graph.add(record.gtsam_factor)
+        if solve:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.config.refine_max_iterations)
+            params.setRelativeErrorTol(self.config.refine_relative_tolerance)
             try:
-                self._isam_update(update)
-                log.warning("session %s: switched to QR factorisation after an indeterminate system", self.name)
-                return
+                values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            except RuntimeError as exc:
+                log.warning("session %s: Levenberg-Marquardt failed too (%s)", self.name, str(exc)[:120])
+        choices = [self._preferred_factorization()]
+        if self.config.qr_fallback and "QR" not in choices:
+            choices.append("QR")
+        failure: RuntimeError | None = None
+        for factorization in choices:
+            for record in self._records:
+                record.slot = None
+            self._isam = gtsam.ISAM2(self.config.isam2_params(factorization))
+            try:
+                self._isam_update(_Update(graph, values, records))
             except RuntimeError as exc:
                 failure = exc
-                self._rebuild()
-        raise OptimizationError(f"GTSAM could not solve {what}; the session is unchanged: "
-                                f"{' '.join(str(failure).split())[:300]}")
+                continue
+            self._factorization = factorization
+            self._checkpoint = (graph, gtsam.Values(values), records)
+            self._checkpoint_id += 1
+            self._journal = []
+            self._mark_all_stale()
+            return
+        raise failure
 
     def _isam_update(self, update: _Update) -> None:
         remove = [r.slot for r in update.removed]
@@ -600,7 +674,7 @@ class Session:
                 state.latest_index = key.index
                 state.latest_key = self.codec.pose(key)
         for state in self._robots.values():
-            if len(state.indices) > 1 and state.indices[-1] < state.indices[-2]:
+            if any(a > b for a, b in zip(state.indices, state.indices[1:])):
                 state.indices.sort()
 
     def _refresh_latest(self, robots: Iterable[str]) -> dict[str, tuple[PoseKey, gtsam.Pose3]]:
@@ -628,7 +702,7 @@ class Session:
             if decision.status is Status.ACCEPTED and not record.active:
                 record.kernel = decision.kernel
                 record.gtsam_factor = closure_factor(record.candidate, decision.kernel)
-                factors.add(decision.factor)
+                factors.add(record.gtsam_factor)
                 added.append(record)
             elif decision.status in (Status.RETRACTED, Status.REJECTED) and record.active:
                 removed.append(record)

@@ -96,6 +96,8 @@ class PoseUncertainty(_Strict):
 def _pose_noise(name: str, value: Any) -> gtsam.noiseModel.Base:
     if name == "sigmas":
         sigmas = np.asarray(value, dtype=float)
+        if not np.all(sigmas > 0):
+            raise InputError(f"sigmas must be positive, got {value}", field=name)
         if sigmas.shape == (3,):
             sigmas = np.sqrt(np.diag(conv.lift_planar_covariance(np.diag(sigmas**2))))
         if sigmas.shape != (6,) or not np.all(sigmas > 0):
@@ -282,11 +284,11 @@ class PositionFactor(_FactorBase):
 class ImuParams(_Strict):
     """Continuous-time IMU noise and gravity (SI units); used by the preintegration."""
 
-    accel_noise_density: float = Field(default=2.0e-3, gt=0, description="m/s²/√Hz")
-    gyro_noise_density: float = Field(default=1.7e-4, gt=0, description="rad/s/√Hz")
-    accel_bias_random_walk: float = Field(default=3.0e-3, gt=0, description="m/s³/√Hz")
-    gyro_bias_random_walk: float = Field(default=2.0e-5, gt=0, description="rad/s²/√Hz")
-    integration_sigma: float = Field(default=1e-8, gt=0, description="m/s/√Hz, integration uncertainty")
+    accel_noise_density: float = Field(default=2.0e-3, gt=0, allow_inf_nan=False, description="m/s²/√Hz")
+    gyro_noise_density: float = Field(default=1.7e-4, gt=0, allow_inf_nan=False, description="rad/s/√Hz")
+    accel_bias_random_walk: float = Field(default=3.0e-3, gt=0, allow_inf_nan=False, description="m/s³/√Hz")
+    gyro_bias_random_walk: float = Field(default=2.0e-5, gt=0, allow_inf_nan=False, description="rad/s²/√Hz")
+    integration_sigma: float = Field(default=1e-8, gt=0, allow_inf_nan=False, description="m/s/√Hz, integration uncertainty")
     gravity: list[FiniteFloat] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="m/s²")
 
 

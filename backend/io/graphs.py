@@ -1,7 +1,8 @@
 """Pose-graph files: g2o (SE2 / SE3:QUAT) and TORO/iSAM text (VERTEX2, EDGE2, VERTEX3, EDGE3).
 
-Every graph is returned on SE(3): 2D graphs are lifted with z = roll = pitch = 0 and tight out-of-plane sigmas
-(``PLANAR_OUT_OF_PLANE_SIGMA``), so the whole back-end works on one pose type. Information matrices are
+Every graph is returned on SE(3): 2D graphs are lifted with z = roll = pitch = 0 and out-of-plane information
+as tight as the measurement's tightest in-plane axis (see :func:`lift_planar_information`), so the whole
+back-end works on one pose type. Information matrices are
 returned in GTSAM's Pose3 tangent order ``[rx, ry, rz, tx, ty, tz]``. Files that carry no vertices are
 initialised by chaining odometry from the lowest index (identity).
 """
@@ -22,8 +23,6 @@ import numpy as np
 
 from backend.errors import FormatError
 
-#: Standard deviation (rad for roll/pitch, m for z) given to the out-of-plane axes of a lifted 2D measurement.
-PLANAR_OUT_OF_PLANE_SIGMA = 1e-3
 
 # Where each planar axis (x, y, theta) lands in GTSAM's Pose3 tangent order [rx, ry, rz, tx, ty, tz].
 _PLANAR_TO_POSE3 = np.array([3, 4, 2])
@@ -64,10 +63,16 @@ class PoseGraph:
 
 
 def lift_planar_information(info_xyt: np.ndarray) -> np.ndarray:
-    """Lift a 3x3 information in (x, y, theta) order to 6x6 in GTSAM Pose3 order."""
+    """Lift a 3x3 information in (x, y, theta) order to 6x6 in GTSAM Pose3 order.
+
+    The out-of-plane axes (roll, pitch, z) get the largest eigenvalue of the planar information: as tight as
+    the tightest in-plane direction. At a planar solution their residuals are exactly zero, so their weight
+    only matters for conditioning; a fixed tiny sigma (1e-3) made Cholesky fail on w10000 (unit information)
+    where the 2D problem itself is well conditioned.
+    """
     out = np.zeros((6, 6))
     out[np.ix_(_PLANAR_TO_POSE3, _PLANAR_TO_POSE3)] = info_xyt
-    tight = 1.0 / PLANAR_OUT_OF_PLANE_SIGMA**2
+    tight = float(np.linalg.eigvalsh(0.5 * (info_xyt + info_xyt.T))[-1])
     for axis in (0, 1, 5):
         out[axis, axis] = tight
     return out

@@ -1,0 +1,71 @@
+"""Dependency aliases: ``ManagerDep``, ``SettingsDep``, ``MetricsDep``, the token check ``Authorized``.
+
+Authentication (only when tokens are configured): a missing, malformed or unknown token gets 401; a valid
+token scoped to other sessions than the ``{session}`` of the path gets 403. The principal is recorded in
+the request's scope state, which is how :mod:`api.middleware` knows the request may be logged.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from api.config import Principal, Settings, TokenTable
+from api.errors import Forbidden, Unauthorized
+from api.metrics import Metrics
+from backend.manager import SessionManager
+from backend.storage import SESSION_NAME
+
+PRINCIPAL_STATE_KEY = "posegraphd_principal"
+
+_bearer = HTTPBearer(auto_error=False, description="Required when the service is configured with tokens.")
+
+
+def get_manager(request: Request) -> SessionManager:
+    return request.app.state.manager
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+def _token_of(request: Request) -> str | None:
+    header = request.headers.get("authorization")
+    if header is None:
+        return None
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not value.strip():
+        return None
+    return value.strip()
+
+
+async def authorize(
+    request: Request, _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Principal:
+    """Check the bearer token against every configured one (constant time) and the session scope."""
+    table: TokenTable = request.app.state.tokens
+    session = request.path_params.get("session")
+    outcome, principal = table.check(_token_of(request), session)
+    if outcome == "unauthenticated":
+        raise Unauthorized("a valid bearer token is required (Authorization: Bearer <token>)")
+    if outcome == "forbidden":
+        raise Forbidden(f"this token is not valid for session {session!r}", field="session")
+    request.scope.setdefault("state", {})[PRINCIPAL_STATE_KEY] = principal
+    return principal
+
+
+ManagerDep = Annotated[SessionManager, Depends(get_manager)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+Authorized = Annotated[Principal, Depends(authorize)]
+#: The ``{session}`` path parameter of every session route.
+SessionName = Annotated[str, Path(pattern=SESSION_NAME.pattern, examples=["default"],
+                                  description="Session name; `default` always exists.")]
+#: For ``APIRouter(dependencies=[require_auth])``.
+require_auth = Depends(authorize)

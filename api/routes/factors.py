@@ -1,0 +1,52 @@
+"""Factors: POST a batch (atomic), retract one by id."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Path
+from starlette.responses import Response
+
+from api.deps import ManagerDep, MetricsDep, SessionName, SettingsDep, require_auth
+from api.responses import json_response
+from api.schemas import ERROR_RESPONSES, FACTOR_EXAMPLES, BatchPublic, FactorBatchCreate, RetractPublic
+from backend.errors import InputError
+
+router = APIRouter(prefix="/v1/sessions/{session}/factors", tags=["factors"], dependencies=[require_auth],
+                   responses=ERROR_RESPONSES)
+
+
+@router.post("", response_model=BatchPublic,
+             responses={409: {"description": "A factor id was used before for a different factor."},
+                        413: {"description": "The body exceeds max_request_bytes."}})
+async def post_factors(
+    body: Annotated[FactorBatchCreate, Body(openapi_examples=FACTOR_EXAMPLES)],
+    manager: ManagerDep, settings: SettingsDep, metrics: MetricsDep, session: SessionName,
+) -> Response:
+    """Apply a batch of factors atomically (all or none) and return the newest pose of every robot it
+    touched, plus one result per factor (loop closures carry the verifier's `decision` and `reason`).
+
+    Factors may carry a client `id`: re-sending an id already applied is a no-op returning the original
+    result (`duplicate: true`), so a client may retry after a timeout; the same id with other content is 409.
+    """
+    if len(body.factors) > settings.max_batch_factors:
+        raise InputError(f"a batch holds at most {settings.max_batch_factors} factors (max_batch_factors), "
+                         f"this one has {len(body.factors)}; split it", field="factors")
+    start = time.perf_counter()
+    factors = [f.model_dump(mode="json", by_alias=True, exclude_none=True) for f in body.factors]
+    result = await manager.apply(session, factors)
+    metrics.observe_batch(result, time.perf_counter() - start)
+    return json_response(result)
+
+
+@router.delete("/{factor_id:path}", response_model=RetractPublic,
+               responses={409: {"description": "Retracting it would leave poses unanchored."}})
+async def retract_factor(
+    manager: ManagerDep, session: SessionName,
+    factor_id: Annotated[str, Path(min_length=1, max_length=128, description="The factor's client id.")],
+) -> Response:
+    """Remove a factor from the graph by its client id (a loop closure's decision becomes `retracted`).
+
+    Retracting an already retracted factor returns its result with `duplicate: true`."""
+    return json_response(await manager.retract(session, factor_id))

@@ -1,0 +1,1 @@
+"""The ``posegraphd`` command line: it sits above ``backend``, ``api`` and ``frontends`` and wires them."""

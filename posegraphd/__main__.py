@@ -1,0 +1,3 @@
+from posegraphd.cli import main
+
+main()
