@@ -1,8 +1,9 @@
 """Dependency aliases: ``ManagerDep``, ``SettingsDep``, ``MetricsDep``, the token check ``Authorized``.
 
 Authentication (only when tokens are configured): a missing, malformed or unknown token gets 401; a valid
-token scoped to other sessions than the ``{session}`` of the path gets 403. The principal is recorded in
-the request's scope state, which is how :mod:`api.middleware` knows the request may be logged.
+token scoped to other sessions than the ``{session}`` of the path gets 403. :class:`api.middleware.
+AuthMiddleware` decides before the body is read and records the principal in the scope's state; the
+dependency hands it to routes (and checks by itself when the app runs without that middleware).
 """
 
 from __future__ import annotations
@@ -23,15 +24,15 @@ PRINCIPAL_STATE_KEY = "posegraphd_principal"
 _bearer = HTTPBearer(auto_error=False, description="Required when the service is configured with tokens.")
 
 
-def get_manager(request: Request) -> SessionManager:
+async def get_manager(request: Request) -> SessionManager:
     return request.app.state.manager
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
@@ -49,6 +50,9 @@ async def authorize(
     request: Request, _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Principal:
     """Check the bearer token against every configured one (constant time) and the session scope."""
+    known = request.scope.get("state", {}).get(PRINCIPAL_STATE_KEY)
+    if known is not None:
+        return known
     table: TokenTable = request.app.state.tokens
     session = request.path_params.get("session")
     outcome, principal = table.check(_token_of(request), session)

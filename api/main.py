@@ -17,7 +17,7 @@ from api import errors
 from api.config import Settings, require_token_for_host
 from api.deps import PRINCIPAL_STATE_KEY
 from api.metrics import Metrics
-from api.middleware import AccessMiddleware, BodyLimitMiddleware
+from api.middleware import AccessMiddleware, AuthMiddleware, BodyLimitMiddleware
 from api.responses import ORJSONResponse
 from api.routes import api_router
 from backend.manager import SessionManager
@@ -72,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     app.include_router(api_router)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes)
+    app.add_middleware(AuthMiddleware, tokens=tokens, principal_key=PRINCIPAL_STATE_KEY)
     app.add_middleware(AccessMiddleware, metrics=app.state.metrics, principal_key=PRINCIPAL_STATE_KEY,
                        auth_enabled=bool(tokens))
     return app

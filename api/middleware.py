@@ -1,4 +1,8 @@
-"""Pure-ASGI middleware: the request-size limit and the access log / request metrics.
+"""Pure-ASGI middleware: authentication, the request-size limit, the access log and request metrics.
+
+Order, outermost first: access log/metrics, authentication, body limit, the app. Authentication comes
+before anything reads the body, so a request without a valid token gets 401 whatever it carries (and
+costs the service nothing more).
 
 The access log is ours (logger ``api.access``); run uvicorn with ``access_log=False``. It records only
 requests that were authorised (any request when no tokens are configured): a request rejected for its
@@ -12,6 +16,7 @@ import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
+from api.config import TokenTable
 from api.errors import error_body
 
 Scope = MutableMapping[str, Any]
@@ -21,6 +26,64 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 access_log = logging.getLogger("api.access")
+
+#: Paths that answer without a token: liveness and the API documentation.
+PUBLIC_PATHS = frozenset({"/healthz", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+_SESSIONS_PREFIX = "/v1/sessions/"
+
+
+def session_of(path: str) -> str | None:
+    """The ``{session}`` of a ``/v1/sessions/{session}/...`` path, else None."""
+    if not path.startswith(_SESSIONS_PREFIX):
+        return None
+    return path[len(_SESSIONS_PREFIX):].split("/", 1)[0] or None
+
+
+def bearer_token(scope: Scope) -> str | None:
+    for name, value in scope.get("headers", ()):
+        if name == b"authorization":
+            scheme, _, token = value.decode("latin-1").partition(" ")
+            token = token.strip()
+            return token if scheme.lower() == "bearer" and token else None
+    return None
+
+
+class AuthMiddleware:
+    """When tokens are configured: 401 without a valid bearer token, 403 for a token scoped to other
+    sessions than the path's; the principal goes into the scope's state for the routes and the access log.
+    Every configured token is compared (constant time), see :meth:`api.config.TokenTable.check`."""
+
+    def __init__(self, app: ASGIApp, tokens: TokenTable, principal_key: str) -> None:
+        self.app = app
+        self.tokens = tokens
+        self.principal_key = principal_key
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not self.tokens or scope.get("path") in PUBLIC_PATHS:
+            await self.app(scope, receive, send)
+            return
+        session = session_of(scope.get("path", ""))
+        outcome, principal = self.tokens.check(bearer_token(scope), session)
+        if outcome == "unauthenticated":
+            await _send_error(send, 401, "unauthorized",
+                              "a valid bearer token is required (Authorization: Bearer <token>)", None,
+                              [(b"www-authenticate", b"Bearer")])
+            return
+        if outcome == "forbidden":
+            await _send_error(send, 403, "forbidden", f"this token is not valid for session {session!r}",
+                              "session")
+            return
+        scope.setdefault("state", {})[self.principal_key] = principal
+        await self.app(scope, receive, send)
+
+
+async def _send_error(send: Send, status: int, code: str, message: str, field: str | None,
+                      headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    body = error_body(code, message, field)
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()), *(headers or [])]})
+    await send({"type": "http.response.body", "body": body})
 
 
 class BodyLimitMiddleware:
@@ -68,12 +131,7 @@ class BodyLimitMiddleware:
         await self.app(scope, replay, send)
 
     async def _reject(self, send: Send, message: str) -> None:
-        body = error_body("request_too_large", message, None)
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": body})
+        await _send_error(send, 413, "request_too_large", message, None, [(b"connection", b"close")])
 
 
 def _content_length(scope: Scope) -> int | None:

@@ -91,8 +91,8 @@ def load_graph(name_or_path: str) -> PoseGraph:
         e = entry(name_or_path)
         return read_graph(e.local_path(), name=e.name)
     if not Path(name_or_path).is_file():
-        raise NotFoundError(f"{name_or_path!r} is neither a catalogue dataset ({', '.join(sorted(entries('posegraph')))})"
-                            " nor a pose-graph file")
+        names = ", ".join(sorted(entries("posegraph")))
+        raise NotFoundError(f"{name_or_path!r} is neither a catalogue dataset ({names}) nor a pose-graph file")
     return read_graph(name_or_path)
 
 

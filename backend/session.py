@@ -45,6 +45,8 @@ from backend.verification.robust import RobustKernelVerifier
 log = logging.getLogger(__name__)
 
 Spec = PriorFactor | BetweenFactor | LoopClosureFactor | PositionFactor | ImuFactor
+#: How many of each robot's newest poses a batch re-seed keeps at the root of the Bayes tree.
+NEWEST_LAST = 3
 
 
 class SessionConfig(BaseModel):
@@ -585,6 +587,19 @@ class Session:
         raise OptimizationError(f"GTSAM could not solve {what}; the session keeps its earlier state: "
                                 f"{' '.join(str(failure).split())[:300]}")
 
+    def _newest_last(self, values: gtsam.Values) -> gtsam.KeyGroupMap:
+        """Ordering constraint for seeding a smoother in one batch: each robot's newest poses are eliminated
+        last, at the root, where the incremental updates to come will touch them. Without it COLAMD may bury
+        them deep in the tree and every later update re-eliminates far more (garage: 1.9x slower after a
+        re-seed)."""
+        constrained = gtsam.KeyGroupMap()
+        for robot, state in self._robots.items():
+            for index in state.indices[-NEWEST_LAST:]:
+                key = self.codec.pose(PoseKey(robot, index))
+                if values.exists(key):
+                    constrained.insert2(key, 1)
+        return constrained
+
     def _escalate_after_failure(self) -> None:
         """Count Cholesky failures; a second one within ``qr_window`` updates of the first keeps the session on
         QR until its next checkpoint. Measured on w10000 lifted to Pose3: incremental Cholesky fails at pose
@@ -622,7 +637,7 @@ class Session:
                 record.slot = None
             self._isam = gtsam.ISAM2(self.config.isam2_params(factorization))
             try:
-                self._isam_update(_Update(graph, values, records))
+                self._isam_update(_Update(graph, values, records), self._newest_last(values))
             except RuntimeError as exc:
                 failure = exc
                 continue
@@ -634,9 +649,9 @@ class Session:
             return
         raise failure
 
-    def _isam_update(self, update: _Update) -> None:
+    def _isam_update(self, update: _Update, constrained: gtsam.KeyGroupMap | None = None) -> None:
         remove = [r.slot for r in update.removed]
-        result = self._isam.update(update.factors, update.values, remove)
+        result = self._isam.update(update.factors, update.values, remove, constrained)
         for record, slot in zip(update.added, result.getNewFactorsIndices(), strict=True):
             record.slot = slot
         for record in update.removed:
@@ -649,7 +664,7 @@ class Session:
         self._isam = gtsam.ISAM2(self.config.isam2_params(self._factorization))
         if self._checkpoint is not None:
             graph, values, records = self._checkpoint
-            self._isam_update(_Update(graph, values, records))
+            self._isam_update(_Update(graph, values, records), self._newest_last(values))
         for update in self._journal:
             self._isam_update(update)
         self._mark_all_stale()
@@ -674,7 +689,7 @@ class Session:
                 state.latest_index = key.index
                 state.latest_key = self.codec.pose(key)
         for state in self._robots.values():
-            if any(a > b for a, b in zip(state.indices, state.indices[1:])):
+            if any(a > b for a, b in zip(state.indices, state.indices[1:], strict=False)):
                 state.indices.sort()
 
     def _refresh_latest(self, robots: Iterable[str]) -> dict[str, tuple[PoseKey, gtsam.Pose3]]:

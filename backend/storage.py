@@ -140,4 +140,5 @@ def stored_sessions(data_dir: Path) -> list[str]:
     folder = data_dir / "sessions"
     if not folder.is_dir():
         return []
-    return sorted(p.name[: -len(SUFFIX)] for p in folder.glob(f"*{SUFFIX}") if SESSION_NAME.match(p.name[: -len(SUFFIX)]))
+    names = (p.name[: -len(SUFFIX)] for p in folder.glob(f"*{SUFFIX}"))
+    return sorted(n for n in names if SESSION_NAME.match(n))

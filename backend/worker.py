@@ -168,6 +168,7 @@ class SessionHost:
             "batches": s._batches, "version": s.version, "factorization": s.factorization,
             "verifier": s.verifier.name, "restore_s": self.restore_s, "durable": self.log is not None,
             "log_entries": self.log.count() if self.log is not None else 0, "config": s.config.model_dump(),
+            "error": s.error() if s.num_poses else 0.0,
         }
 
     def refine(self, should_stop=None) -> dict:

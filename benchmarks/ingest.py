@@ -162,13 +162,15 @@ def run(name: str, refine: bool = True) -> dict:
 
 COLUMNS = ["dataset", "poses", "factors", "raw_stream_s", "session_stream_s", "stream_ratio", "refine_s",
            "final_error", "batch_lm_error", "error_ratio", "p50_update_ms", "p99_update_ms", "peak_rss_mb"]
+HTTP_COLUMNS = ["dataset", "session_stream_s", "http_stream_s", "http_ratio", "http_p50_ms", "http_p99_ms",
+                "get_trajectory_ms", "restart_s"]
 
 
-def table(rows: list[dict]) -> str:
+def table(rows: list[dict], columns: list[str] = COLUMNS) -> str:
     def cell(v):
         return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(cell(r[c]) for c in COLUMNS) + " |" for r in rows]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r[c]) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -183,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.dataset:
         row = run(name, refine=not args.no_refine)
         if args.http:
-            from benchmarks.ingest_http import run_http  # the HTTP part lives with the service
+            from ingest_http import run_http  # beside this script (benchmarks/ is not a package)
 
             row.update(run_http(name, row))
         rows.append(row)
@@ -192,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
     print(table(rows))
+    if args.http:
+        print(table(rows, HTTP_COLUMNS))
     return 0
 
 

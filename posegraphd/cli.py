@@ -10,7 +10,7 @@ import json
 import logging
 import sys
 from dataclasses import asdict
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -22,7 +22,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split
 log = logging.getLogger("posegraphd")
 
 
-class ExportFormat(str, Enum):
+class ExportFormat(StrEnum):
     json = "json"
     tum = "tum"
     kitti = "kitti"
@@ -39,6 +39,8 @@ def serve(
     in_memory: Annotated[bool, typer.Option(help="Keep nothing on disk (tests, demos).")] = False,
     idle_refine_s: Annotated[float, typer.Option(help="Refine a map after this long without requests; 0 = never.")]
     = 0.5,
+    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint a session after this many logged batches.")]
+    = 2000,
     log_level: Annotated[str, typer.Option(help="debug, info, warning or error.")] = "info",
 ) -> None:
     """Start the HTTP service (embedded SQLite storage under --data-dir)."""
@@ -48,7 +50,7 @@ def serve(
     from api.main import create_app
 
     overrides = {"host": host, "port": port, "data_dir": data_dir, "in_memory": in_memory,
-                 "idle_refine_s": idle_refine_s}
+                 "idle_refine_s": idle_refine_s, "checkpoint_every": checkpoint_every}
     if token:
         overrides["tokens"] = token
     if token_file is not None:
@@ -121,7 +123,8 @@ def export(
     server: Annotated[str, typer.Option(help="URL of the running service.")] = "http://127.0.0.1:8000",
     token: Annotated[str | None, typer.Option(help="Bearer token.")] = None,
     robot: Annotated[str | None, typer.Option(help="Only this robot.")] = None,
-    output: Annotated[Path | None, typer.Option("--output", "-o", help="File to write (default: stdout).")] = None,
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="File to write (default: stdout).")]
+    = None,
 ) -> None:
     """Fetch a session's optimised trajectory from a running service."""
     from frontends.client import PosegraphClient

@@ -63,7 +63,7 @@ async def get_trajectory(
         body = hit[1]
     else:
         body = _render(session, data, robot, fmt)
-        if len(cache) > 256:
+        if len(cache) >= 64:  # bounded: a few sessions x robots x formats
             cache.clear()
         cache[cache_key] = (data, body)
     return Response(body, media_type="application/json" if fmt == "json" else TEXT)

@@ -266,7 +266,8 @@ class PositionFactor(_FactorBase):
                 raise InputError("sigmas must be positive", field="sigmas")
             self._noise = _cached_diagonal(sigmas)
         else:
-            cov = conv.check_spd(conv.as_square(self.covariance, 3, "covariance", "covariance"), "covariance", "covariance")
+            square = conv.as_square(self.covariance, 3, "covariance", "covariance")
+            cov = conv.check_spd(square, "covariance", "covariance")
             self._noise = _cached_gaussian(cov, is_information=False)
         return self
 
@@ -284,11 +285,13 @@ class PositionFactor(_FactorBase):
 class ImuParams(_Strict):
     """Continuous-time IMU noise and gravity (SI units); used by the preintegration."""
 
-    accel_noise_density: float = Field(default=2.0e-3, gt=0, allow_inf_nan=False, description="m/s²/√Hz")
+    accel_noise_density: float = Field(default=2.0e-3, gt=0, allow_inf_nan=False,
+                                       description="m/s²/√Hz")
     gyro_noise_density: float = Field(default=1.7e-4, gt=0, allow_inf_nan=False, description="rad/s/√Hz")
     accel_bias_random_walk: float = Field(default=3.0e-3, gt=0, allow_inf_nan=False, description="m/s³/√Hz")
     gyro_bias_random_walk: float = Field(default=2.0e-5, gt=0, allow_inf_nan=False, description="rad/s²/√Hz")
-    integration_sigma: float = Field(default=1e-8, gt=0, allow_inf_nan=False, description="m/s/√Hz, integration uncertainty")
+    integration_sigma: float = Field(default=1e-8, gt=0, allow_inf_nan=False,
+                                     description="m/s/√Hz, integration uncertainty")
     gravity: list[FiniteFloat] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="m/s²")
 
 

@@ -23,7 +23,6 @@ import numpy as np
 
 from backend.errors import FormatError
 
-
 # Where each planar axis (x, y, theta) lands in GTSAM's Pose3 tangent order [rx, ry, rz, tx, ty, tz].
 _PLANAR_TO_POSE3 = np.array([3, 4, 2])
 # g2o / TORO 3D order (x, y, z, rx, ry, rz) -> GTSAM order (rx, ry, rz, tx, ty, tz).

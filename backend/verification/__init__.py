@@ -3,4 +3,5 @@
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
 from backend.verification.robust import RobustKernelVerifier, closure_factor, make_kernel
 
-__all__ = ["Candidate", "Decision", "SessionView", "Status", "Verifier", "RobustKernelVerifier", "closure_factor", "make_kernel"]
+__all__ = ["Candidate", "Decision", "SessionView", "Status", "Verifier", "RobustKernelVerifier", "closure_factor",
+           "make_kernel"]

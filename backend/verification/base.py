@@ -20,7 +20,7 @@ import numpy as np
 from backend.factors.specs import LoopClosureFactor, RobustKernel
 
 
-class Status(str, enum.Enum):
+class Status(enum.StrEnum):
     ACCEPTED = "accepted"
     REJECTED = "rejected"
     PENDING = "pending"

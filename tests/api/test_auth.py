@@ -47,6 +47,16 @@ def test_without_a_valid_token_401_and_nothing_changes(secured, headers, caplog)
     assert secured.get("/metrics", headers=headers).status_code == 401
 
 
+def test_401_comes_before_anything_reads_the_body(secured):
+    garbage = secured.post("/v1/sessions/default/factors", content=b"{not json",
+                           headers={"content-type": "application/json"})
+    assert garbage.status_code == 401
+    huge = secured.post("/v1/sessions/default/factors", content=b" " * (33 * 1024 * 1024))
+    assert huge.status_code == 401
+    assert secured.get("/v1/no/such/path").status_code == 401
+    assert secured.get("/v1/no/such/path", headers=auth(ADMIN)).status_code == 404
+
+
 def test_authorised_requests_are_logged(secured, caplog):
     with caplog.at_level(logging.INFO, logger="api.access"):
         assert secured.post("/v1/sessions/default/factors", json={"factors": square_loop()},

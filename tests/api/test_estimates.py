@@ -49,7 +49,8 @@ def test_tum_and_kitti_match_json(mapped, robot):
     tum = mapped.get(f"{BASE}/trajectory", params={"robot": robot, "format": "tum"})
     assert tum.status_code == 200 and tum.headers["content-type"].startswith("text/plain")
     traj = read_tum(io.StringIO(tum.text))
-    expected_stamps = [s if s is not None else float(i) for s, i in zip(body["stamps"], body["indices"])]
+    expected_stamps = [s if s is not None else float(i)
+                       for s, i in zip(body["stamps"], body["indices"], strict=True)]
     assert np.allclose(traj.stamps, expected_stamps)  # a pose without a stamp gets its index
     assert np.allclose(traj.positions_xyz, t, atol=1e-8)
     assert np.allclose(np.abs(np.sum(traj.orientations_quat_wxyz * q, axis=1)), 1.0, atol=1e-9)

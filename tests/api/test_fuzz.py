@@ -22,6 +22,7 @@ from api.main import create_app
 from tests.api.helpers import LiveServer, make_settings, open_client, square_loop
 
 MAX_EXAMPLES = 25
+MAX_EXAMPLES_BY_PATH = {"/v1/sessions/{session}/factors": 150}  # the endpoint that changes the map
 SPEC = create_app(make_settings(None)).openapi()  # no lifespan needed for the document
 STREAMING = {("GET", "/v1/sessions/{session}/events")}  # an endless stream; covered by test_events.py
 OPERATIONS = sorted((method.upper(), path) for path, item in SPEC["paths"].items() for method in item
@@ -53,7 +54,7 @@ def test_no_server_errors(fuzz_server: LiveServer, fuzz_schema, method: str, pat
     strategy = st.one_of(operation.as_strategy(generation_mode=GenerationMode.POSITIVE),
                          operation.as_strategy(generation_mode=GenerationMode.NEGATIVE))
 
-    @settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
+    @settings(max_examples=MAX_EXAMPLES_BY_PATH.get(path, MAX_EXAMPLES), deadline=None, derandomize=True, database=None,
               phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
     @given(case=strategy)
     def check(case) -> None:
