@@ -16,6 +16,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from api.config import Principal, Settings, TokenTable
 from api.errors import Forbidden, Unauthorized
 from api.metrics import Metrics
+from api.middleware import bearer_token
 from backend.manager import SessionManager
 from backend.storage import SESSION_NAME
 
@@ -36,16 +37,6 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-def _token_of(request: Request) -> str | None:
-    header = request.headers.get("authorization")
-    if header is None:
-        return None
-    scheme, _, value = header.partition(" ")
-    if scheme.lower() != "bearer" or not value.strip():
-        return None
-    return value.strip()
-
-
 async def authorize(
     request: Request, _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Principal:
@@ -55,7 +46,7 @@ async def authorize(
         return known
     table: TokenTable = request.app.state.tokens
     session = request.path_params.get("session")
-    outcome, principal = table.check(_token_of(request), session)
+    outcome, principal = table.check(bearer_token(request.scope), session)
     if outcome == "unauthenticated":
         raise Unauthorized("a valid bearer token is required (Authorization: Bearer <token>)")
     if outcome == "forbidden":

@@ -99,6 +99,8 @@ class FactorResultPublic(_Out):
     status: str = Field(description="applied | accepted | rejected | pending | retracted")
     reason: str = Field(description="Why a loop closure got its status (empty for other factors).")
     duplicate: bool = Field(description="The id was applied before; this is the original result.")
+    decision: str | None = Field(default=None, description="Loop closures only: accepted | rejected | pending "
+                                 "(the same as status).")
 
 
 class BatchPublic(_Out):

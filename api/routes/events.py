@@ -29,7 +29,8 @@ def estimate_event(session: str, event: dict) -> dict:
         return {"session": session, "version": event["version"], "kind": "refine", "latest": None,
                 "detail": event["refined"]}
     factors = event.get("factors", [])
-    decisions = [f for f in factors if f.get("type") == "loop_closure" and not f.get("duplicate")]
+    decisions = [{**f, "decision": f["status"]} for f in factors
+                 if f.get("type") == "loop_closure" and not f.get("duplicate")]
     return {"session": session, "version": event.get("version"), "kind": "batch",
             "latest": event.get("latest"), "detail": {"batch": event.get("batch"), "factors": len(factors),
                        "created": len(event.get("created", [])), "loop_closures": decisions}}

@@ -25,7 +25,7 @@ async def post_factors(
     manager: ManagerDep, settings: SettingsDep, metrics: MetricsDep, session: SessionName,
 ) -> Response:
     """Apply a batch of factors atomically (all or none) and return the newest pose of every robot it
-    touched, plus one result per factor (loop closures carry the verifier's `decision` and `reason`).
+    touched, plus one result per factor (a loop closure's carries the verifier's `decision` and its `reason`).
 
     Factors may carry a client `id`: re-sending an id already applied is a no-op returning the original
     result (`duplicate: true`), so a client may retry after a timeout; the same id with other content is 409.
@@ -37,7 +37,12 @@ async def post_factors(
     factors = [f.model_dump(mode="json", by_alias=True, exclude_none=True) for f in body.factors]
     result = await manager.apply(session, factors)
     metrics.observe_batch(result, time.perf_counter() - start)
-    return json_response(result)
+    return json_response({**result, "factors": with_decisions(result["factors"])})
+
+
+def with_decisions(results: list[dict]) -> list[dict]:
+    """Loop closures' results also name their fate ``decision`` (the conventions' word for their status)."""
+    return [{**r, "decision": r["status"]} if r.get("type") == "loop_closure" else r for r in results]
 
 
 @router.delete("/{factor_id:path}", response_model=RetractPublic,

@@ -14,6 +14,7 @@ from backend.errors import ConflictError
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[require_auth],
                    responses=ERROR_RESPONSES)
 
+
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic,
              responses={409: {"description": "The name is taken, or max_sessions is reached."}})
 async def create_session(body: SessionCreate, manager: ManagerDep, settings: SettingsDep,

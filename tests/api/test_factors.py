@@ -29,6 +29,7 @@ def test_batch_returns_latest_poses_and_decisions(client):
     assert all(f["status"] == "applied" for f in body["factors"][:5])
     closure = body["factors"][-1]
     assert closure["id"] == "r-lc" and closure["status"] in ("accepted", "rejected", "pending")
+    assert closure["decision"] == closure["status"] and "decision" not in body["factors"][0]
     assert closure["reason"]
     assert info(client)["factors"] == 6
 

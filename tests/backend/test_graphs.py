@@ -224,7 +224,7 @@ def test_edges_only_3d_file_starts_at_the_lowest_index_with_identity():
     indices = [5, 6, 7, 8, 9]
     truth = {5: gtsam.Pose3()}
     lines = []
-    for a, b in zip(indices, indices[1:]):
+    for a, b in zip(indices, indices[1:], strict=False):
         step = gtsam.Pose3.Expmap(rng.normal(scale=[0.3, 0.3, 0.3, 1.0, 1.0, 1.0]))
         truth[b] = truth[a].compose(step)
         ypr = step.rotation().ypr()

@@ -33,7 +33,10 @@ def wire(pose: gtsam.Pose3) -> dict:
     return {"t": t, "q_wxyz": q}
 
 
-def prior(key: str, pose: gtsam.Pose3 = gtsam.Pose3(), sigma: float = 1e-3, **extra):
+IDENTITY = gtsam.Pose3()
+
+
+def prior(key: str, pose: gtsam.Pose3 = IDENTITY, sigma: float = 1e-3, **extra):
     return ADAPTER.validate_python({"type": "prior", "key": key, "pose": wire(pose), "sigmas": [sigma] * 6,
                                     **extra})
 
@@ -541,13 +544,13 @@ def _failing(monkeypatch, s: Session, factor_id: str, only_cholesky: bool) -> li
     original = s._isam_update
     failures: list[str] = []
 
-    def update(u):
+    def update(u, *args):
         factorization = s._isam.params().getFactorization()
         carries = any(r.spec.id == factor_id for r in u.added)
         if carries and (factorization == "CHOLESKY" or not only_cholesky):
             failures.append(factorization)
             raise RuntimeError("Indeterminate linear system detected while working near variable x6")
-        return original(u)
+        return original(u, *args)
 
     monkeypatch.setattr(s, "_isam_update", update)
     return failures
@@ -577,11 +580,11 @@ def test_a_transient_failure_still_applies_the_batch(monkeypatch):
     original = s._isam_update
     calls = [0]
 
-    def flaky(update):
+    def flaky(update, *args):
         calls[0] += 1
         if calls[0] == 1:
             raise RuntimeError("Indeterminate linear system detected while working near variable x6")
-        return original(update)
+        return original(update, *args)
 
     monkeypatch.setattr(s, "_isam_update", flaky)
     result = s.apply(_failing_batch(poses))
@@ -629,10 +632,10 @@ def test_gtsam_failure_on_retraction_restores_the_session(monkeypatch):
     original = s._isam_update
     state = {"retracting": True}
 
-    def update(u):
+    def update(u, *args):
         if state["retracting"] and not any(r.spec.id == "lc" for r in u.added):
             raise RuntimeError("Indeterminate linear system detected while working near variable x5")
-        return original(u)
+        return original(u, *args)
 
     monkeypatch.setattr(s, "_isam_update", update)
     with pytest.raises(OptimizationError):
