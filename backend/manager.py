@@ -55,9 +55,20 @@ class SessionHandle:
     process: multiprocessing.process.BaseProcess
     conn: multiprocessing.connection.Connection
     info: dict
+    status: object  # shared [version, busy], written by the host
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     published: _Published = field(default_factory=_Published)
     subscribers: set[asyncio.Queue] = field(default_factory=set)
+    watcher: asyncio.Task | None = None
+
+    @property
+    def host_version(self) -> int:
+        return int(self.status[0])
+
+    @property
+    def busy(self) -> bool:
+        """A write in flight or the host refining: a round trip would wait."""
+        return self.lock.locked() or bool(self.status[1])
 
     def roundtrip(self, message: dict) -> dict:
         try:
@@ -108,19 +119,30 @@ class SessionManager:
 
     async def _spawn(self, name: str, config: SessionConfig | None) -> SessionHandle:
         parent, child = _context().Pipe()
+        status = _context().Array("q", [-1, 0], lock=False)
         process = _context().Process(
             target=host_main, name=f"posegraphd-session-{name}", daemon=True,
             args=(name, str(self.data_dir) if self.data_dir else None,
-                  (config or self.session_config).model_dump(), asdict(self.host), child))
+                  (config or self.session_config).model_dump(), asdict(self.host), child, status))
         process.start()
         child.close()
-        reply = await asyncio.get_running_loop().run_in_executor(None, parent.recv)
+        try:
+            reply = await asyncio.get_running_loop().run_in_executor(None, parent.recv)
+        except (EOFError, OSError):
+            process.join(timeout=5)
+            raise HostUnavailableError(f"the host of session {name!r} died while starting "
+                                       f"(exit code {process.exitcode}); see the service log") from None
         if not reply["ok"]:
             process.join(timeout=5)
             _raise(reply["error"])
-        return SessionHandle(name, process, parent, reply["value"])
+        handle = SessionHandle(name, process, parent, reply["value"], status)
+        handle.published.version = handle.host_version
+        handle.watcher = asyncio.get_running_loop().create_task(self._watch(handle))
+        return handle
 
     async def _stop(self, handle: SessionHandle) -> None:
+        if handle.watcher is not None:
+            handle.watcher.cancel()
         async with handle.lock:
             try:
                 await asyncio.get_running_loop().run_in_executor(None, handle.roundtrip, {"op": "stop"})
@@ -183,7 +205,10 @@ class SessionManager:
         log.error("session %s: host died; restarting it from its log", handle.name)
         handle.process.join(timeout=1)
         fresh = await self._spawn(handle.name, None)
-        handle.process, handle.conn, handle.info = fresh.process, fresh.conn, fresh.info
+        if handle.watcher is not None:
+            handle.watcher.cancel()
+        handle.process, handle.conn, handle.info, handle.status = fresh.process, fresh.conn, fresh.info, fresh.status
+        handle.watcher = fresh.watcher
 
     async def apply(self, name: str, factors: list[dict]) -> dict:
         result = await self.call(name, "apply", factors=factors)
@@ -202,15 +227,20 @@ class SessionManager:
         return result
 
     async def trajectory(self, name: str, robot: str | None = None) -> dict:
-        """The trajectory at the newest version, or the last published one while the host is busy."""
+        """The trajectory at the host's newest version, or the last published one while the host is busy
+        (a write in flight or a refinement running): readers never wait behind an optimisation."""
         handle = self.handle(name)
         published = handle.published
-        if published.trajectory is not None and (handle.lock.locked()
-                                                 or published.trajectory_version == published.version):
-            data = published.trajectory
+        cached = published.trajectory
+        if cached is not None and (handle.busy or published.trajectory_version == handle.host_version):
+            data = cached
         else:
-            data = await self.call(name, "trajectory")
-            published.trajectory, published.trajectory_version = data, data["version"]
+            known = published.trajectory_version if cached is not None else None
+            data = await self.call(name, "trajectory", known_version=known)
+            if data.get("unchanged"):
+                data = cached
+            else:
+                published.trajectory, published.trajectory_version = data, data["version"]
             published.version = max(published.version, data["version"])
         if robot is None:
             return data
@@ -219,6 +249,14 @@ class SessionManager:
         return {"version": data["version"], "robots": {robot: data["robots"][robot]}}
 
     # ---------------------------------------------------------------------------------------- events
+    async def _watch(self, handle: SessionHandle, period_s: float = 0.25) -> None:
+        """Turn changes the host makes on its own (idle refinements) into events."""
+        while True:
+            await asyncio.sleep(period_s)
+            version = handle.host_version
+            if version > handle.published.version and not handle.busy:
+                self._publish(handle, {"version": version, "refined": {"installed": True, "by": "idle refinement"}})
+
     def _publish(self, handle: SessionHandle, event: dict) -> None:
         handle.published.version = max(handle.published.version, event.get("version", -1))
         for queue in list(handle.subscribers):

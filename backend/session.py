@@ -373,6 +373,10 @@ class Session:
         keys = gtsam.KeyVector([key_a, key_b])
         return self._isam.jointMarginalCovariance(keys).fullMatrix()
 
+    def pose_marginal_covariance(self, gtsam_key: int) -> np.ndarray:
+        """6x6 marginal of one pose (cheap for the newest: it sits at the Bayes-tree root)."""
+        return self._isam.marginalCovariance(gtsam_key)
+
     def accepted_candidates(self) -> list[Candidate]:
         return [r.candidate for r in self._records if r.candidate is not None and r.active]
 

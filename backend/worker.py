@@ -141,7 +141,11 @@ class SessionHost:
             "update_ms": result.update_s * 1e3,
         }
 
-    def trajectory(self, robot: str | None = None) -> dict:
+    def trajectory(self, robot: str | None = None, known_version: int | None = None) -> dict:
+        """Per-robot arrays of the estimate; just ``{"version", "unchanged": True}`` if the caller already holds
+        ``known_version``."""
+        if known_version is not None and known_version == self.session.version:
+            return {"version": known_version, "unchanged": True}
         arrays = self.session.trajectory_arrays()
         if robot is not None:
             if robot not in arrays:
@@ -175,7 +179,7 @@ class SessionHost:
         job = self.session.begin_refine()
         job.run(should_stop)
         if job.result is None:
-            return {"installed": False, "reason": "interrupted by a request"}
+            return {"installed": False, "reason": "interrupted by a write"}
         result = self.session.finish_refine(job, on_installed=self._write_checkpoint)
         self.refined_version = self.session.version
         return asdict(result)
@@ -185,15 +189,18 @@ class SessionHost:
         return {"factors": [r.spec.model_dump(mode="json", by_alias=True, exclude_none=True)
                             for r in self.session.records if r.active]}
 
-    def idle(self, conn: multiprocessing.connection.Connection) -> None:
-        """Refine while nobody is waiting; the result is kept only if no request interrupted it."""
-        if self.host.idle_refine_s <= 0 or self.refined_version == self.session.version:
+    def wants_refine(self) -> bool:
+        return self.host.idle_refine_s > 0 and self.refined_version != self.session.version
+
+    def idle(self, should_stop) -> None:
+        """Refine now; ``should_stop`` (polled between iterations) abandons the solve for a waiting write."""
+        if not self.wants_refine():
             return
         if self.session.num_poses < 2:
             self.refined_version = self.session.version
             return
-        outcome = self.refine(should_stop=conn.poll)
-        if outcome.get("installed") is False and outcome.get("reason") != "interrupted by a request":
+        outcome = self.refine(should_stop=should_stop)
+        if outcome.get("installed") is False and outcome.get("reason") != "interrupted by a write":
             self.refined_version = self.session.version  # nothing to gain until the graph changes
 
     def close(self) -> None:
@@ -202,11 +209,16 @@ class SessionHost:
 
 
 HANDLERS = ("apply", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
+#: Requests that leave the session as it is: served even in the middle of a refinement.
+READS = frozenset({"trajectory", "pose", "decisions", "info", "export_graph"})
 
 
 def host_main(name: str, data_dir: str | None, config: dict | None, host: dict,
-              conn: multiprocessing.connection.Connection) -> None:
-    """Process entry point: restore the session, report readiness, then serve requests until ``stop``."""
+              conn: multiprocessing.connection.Connection, status=None) -> None:
+    """Process entry point: restore the session, report readiness, then serve requests until ``stop``.
+
+    ``status`` is a shared ``[version, busy]`` array the service reads without a round trip: the estimate's
+    version after every change (idle refinements included) and whether the host is refining right now."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         session_host = SessionHost(name, Path(data_dir) if data_dir else None,
@@ -214,26 +226,76 @@ def host_main(name: str, data_dir: str | None, config: dict | None, host: dict,
     except BaseException as exc:  # noqa: BLE001 - report any start-up failure to the parent
         conn.send({"ok": False, "error": error_payload(exc)})
         return
-    conn.send({"ok": True, "value": session_host.info()})
-    host_config = session_host.host
-    while True:
-        timeout = host_config.idle_refine_s if host_config.idle_refine_s > 0 else None
-        if not conn.poll(timeout):
-            session_host.idle(conn)
-            continue
+    _HostLoop(session_host, conn, status).run()
+    session_host.close()
+
+
+class _HostLoop:
+    """Serves requests in order; refines once no write has come for ``idle_refine_s``. During a refinement,
+    reads are answered between iterations (the session is untouched until the solve is installed) and a
+    write abandons the solve."""
+
+    def __init__(self, session_host: SessionHost, conn: multiprocessing.connection.Connection, status) -> None:
+        self.host = session_host
+        self.conn = conn
+        self.status = status
+        self.pending: dict | None = None
+        self.last_write = time.monotonic()
+
+    def publish(self, busy: int) -> None:
+        if self.status is not None:
+            self.status[0], self.status[1] = self.host.session.version, busy
+
+    def run(self) -> None:
+        self.publish(0)
+        self.conn.send({"ok": True, "value": self.host.info()})
+        while True:
+            request = self.pending or self._next_request()
+            self.pending = None
+            if request is None:
+                continue
+            if request.get("op") == "stop":
+                self.conn.send({"ok": True, "value": None})
+                return
+            if request.get("op") not in READS:
+                self.last_write = time.monotonic()
+            self.conn.send(self.serve(request))
+
+    def _next_request(self) -> dict | None:
+        """The next request, or None after an idle refinement ran instead."""
+        idle_s = self.host.host.idle_refine_s
+        timeout = None
+        if self.host.wants_refine():
+            timeout = max(0.0, idle_s - (time.monotonic() - self.last_write))
         try:
-            request = conn.recv()
+            if not self.conn.poll(timeout):
+                self.publish(1)
+                self.host.idle(self._interrupted)
+                self.publish(0)
+                return None
+            return self.conn.recv()
         except EOFError:
-            break
+            return {"op": "stop"}
+
+    def _interrupted(self) -> bool:
+        """Polled between refinement iterations: answer reads, stop for a write."""
+        while self.conn.poll():
+            request = self.conn.recv()
+            if request.get("op") in READS:
+                self.conn.send(self.serve(request))
+            else:
+                self.pending = request
+                return True
+        return False
+
+    def serve(self, request: dict) -> dict:
         op = request.get("op")
-        if op == "stop":
-            conn.send({"ok": True, "value": None})
-            break
         try:
             if op not in HANDLERS:
                 raise InputError(f"unknown operation {op!r}")
-            value = getattr(session_host, op)(**request.get("args", {}))
-            conn.send({"ok": True, "value": value})
+            value = getattr(self.host, op)(**request.get("args", {}))
+            reply = {"ok": True, "value": value}
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller, the host lives on
-            conn.send({"ok": False, "error": error_payload(exc)})
-    session_host.close()
+            reply = {"ok": False, "error": error_payload(exc)}
+        self.publish(0)
+        return reply

@@ -21,7 +21,7 @@ import random
 import time
 from collections.abc import Iterable, Iterator
 from itertools import count
-from typing import Any, Literal, TypedDict
+from typing import Any, Literal, NotRequired, TypedDict
 from urllib.parse import quote
 from uuid import uuid4
 
@@ -72,6 +72,7 @@ class FactorResult(TypedDict):
     status: str  # applied | accepted | rejected | pending | retracted
     reason: str
     duplicate: bool
+    decision: NotRequired[str]  # loop closures only: accepted | rejected | pending
 
 
 class BatchResult(TypedDict):

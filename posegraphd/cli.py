@@ -47,7 +47,7 @@ def serve(
     import uvicorn
 
     from api.config import Settings, require_token_for_host
-    from api.main import create_app
+    from api.main import create_app, uvicorn_options
 
     overrides = {"host": host, "port": port, "data_dir": data_dir, "in_memory": in_memory,
                  "idle_refine_s": idle_refine_s, "checkpoint_every": checkpoint_every}
@@ -60,7 +60,7 @@ def serve(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     where = "in memory" if in_memory else f"data in {data_dir.resolve()}"
     typer.echo(f"posegraphd serving on http://{host}:{port} ({where}); API docs at http://{host}:{port}/docs")
-    uvicorn.run(create_app(settings), host=host, port=port, access_log=False, log_level=log_level.lower())
+    uvicorn.run(create_app(settings), **{**uvicorn_options(settings), "log_level": log_level.lower()})
 
 
 @app.command()

@@ -1,0 +1,137 @@
+"""Verifier benchmark: a dataset's stream with injected false loop closures through a verifying session.
+
+    python benchmarks/verifier.py --dataset intel --policy random --outliers 50% --seed 1 --json out/v.json
+    python benchmarks/verifier.py --sweep [--dataset intel ...]      # datasets x policies x 10/50/100/500 %
+
+``--outliers`` is a fraction (``0.5`` or ``50%``) of the true closures, or an absolute count (``1000``).
+Precision and recall are over the closures' statuses at the end of the stream (labels from factor ids, see
+``outliers.py``). Both runs (with outliers and the verifier; without outliers and the default verifier,
+``stream_s_no_verifier``) time ``Session.apply`` on parsed specs and are refined once at the end (LM); ATE
+(SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from backend import catalogue
+from backend.conventions import PoseKey
+from backend.evaluation import ate
+from backend.io.trajectory import Trajectory
+from backend.replay import batch_lm, graph_stream, parse_factors
+from backend.session import Session
+from backend.verification import ConsistencyConfig, ConsistencyVerifier
+from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+
+SWEEP_FRACTIONS = (0.1, 0.5, 1.0, 5.0)
+SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500")
+_PLAIN: dict[str, tuple[float, dict[int, gtsam.Pose3]]] = {}
+
+
+def _stream(batches, session: Session) -> float:
+    specs = [parse_factors(b.factors) for b in batches]
+    start = time.perf_counter()
+    for s in specs:
+        session.apply(s)
+    seconds = time.perf_counter() - start
+    session.refine()
+    return seconds
+
+
+def _poses(session: Session, indices: list[int]) -> dict[int, gtsam.Pose3]:
+    est = session.estimate()
+    return {i: est.atPose3(session.codec.pose(PoseKey("r", i))) for i in indices}
+
+
+def _ate(poses: dict[int, gtsam.Pose3], reference: dict[int, gtsam.Pose3]) -> float:
+    common = [i for i in sorted(poses) if i in reference]
+    est = Trajectory.from_matrices(np.array([poses[i].matrix() for i in common]))
+    ref = Trajectory.from_matrices(np.array([reference[i].matrix() for i in common]))
+    return float(ate(est, ref, align="se3").rmse)
+
+
+def _reference(name: str, graph) -> dict[int, gtsam.Pose3]:
+    truth = catalogue.ground_truth_poses(name)
+    if truth:
+        return truth
+    values = batch_lm(graph).values
+    return {i: values.atPose3(gtsam.symbol("x", i)) for i in graph.indices}
+
+
+def run(name: str, policy: str, outliers: float | int, seed: int = 0,
+        config: ConsistencyConfig | None = None) -> dict:
+    graph = catalogue.load_graph(name)
+    reference = _reference(name, graph)
+    if name not in _PLAIN:
+        plain = Session(name)
+        seconds = _stream(list(graph_stream(graph)), plain)
+        _PLAIN[name] = (seconds, _poses(plain, graph.indices))
+    plain_s, plain_poses = _PLAIN[name]
+    batches, info = labelled_stream(graph, policy, outliers, seed)
+    session = Session(name, verifier=ConsistencyVerifier(config))
+    stream_s = _stream(batches, session)
+    closures = [r for r in session.records if r.candidate is not None]
+    accepted_true = sum(1 for r in closures if r.status == "accepted" and is_true(r.spec.id))
+    accepted_false = sum(1 for r in closures if r.status == "accepted" and is_false(r.spec.id))
+    accepted = accepted_true + accepted_false
+    return {
+        "dataset": name, "policy": policy, "outliers": outliers, "seed": seed,
+        "true_closures": info.true_closures, "false_closures": info.false_closures,
+        "accepted_true": accepted_true, "accepted_false": accepted_false,
+        "precision": accepted_true / accepted if accepted else 1.0,
+        "recall": accepted_true / info.true_closures if info.true_closures else 1.0,
+        "ate_m": _ate(_poses(session, graph.indices), reference),
+        "ate_outlier_free_m": _ate(plain_poses, reference),
+        "stream_s": round(stream_s, 3), "stream_s_no_verifier": round(plain_s, 3),
+        "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
+    }
+
+
+COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "accepted_true", "accepted_false",
+           "precision", "recall", "ate_m", "ate_outlier_free_m", "stream_s", "stream_s_no_verifier", "retractions"]
+
+
+def table(rows: list[dict]) -> str:
+    def cell(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(cell(r[c]) for c in COLUMNS) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", action="append", help="catalogue name (repeatable with --sweep)")
+    parser.add_argument("--policy", choices=POLICIES, default="random")
+    parser.add_argument("--outliers", type=parse_outliers, default=0.5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--sweep", action="store_true")
+    args = parser.parse_args(argv)
+    if args.sweep:
+        jobs = [(d, p, x) for d in (args.dataset or SWEEP_DATASETS) for p in POLICIES for x in SWEEP_FRACTIONS]
+        jobs += [(d, "random", 1000) for d in (args.dataset or SWEEP_DATASETS)]
+    else:
+        if not args.dataset:
+            parser.error("--dataset is required without --sweep")
+        jobs = [(args.dataset[0], args.policy, args.outliers)]
+    rows = []
+    for d, p, x in jobs:
+        rows.append(run(d, p, x, args.seed))
+        print(json.dumps(rows[-1]), flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
