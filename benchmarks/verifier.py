@@ -20,6 +20,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
 
 from backend import catalogue
 from backend.conventions import PoseKey
@@ -28,7 +29,6 @@ from backend.io.trajectory import Trajectory
 from backend.replay import batch_lm, graph_stream, parse_factors
 from backend.session import Session
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
-from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
 
 SWEEP_FRACTIONS = (0.1, 0.5, 1.0, 5.0)
 SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500")

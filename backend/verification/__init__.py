@@ -4,5 +4,5 @@ from backend.verification.base import Candidate, Decision, SessionView, Status, 
 from backend.verification.consistency import ConsistencyConfig, ConsistencyVerifier, between_jacobians
 from backend.verification.robust import RobustKernelVerifier, closure_factor, make_kernel
 
-__all__ = ["Candidate", "Decision", "SessionView", "Status", "Verifier", "ConsistencyConfig", "ConsistencyVerifier", "between_jacobians", "RobustKernelVerifier", "closure_factor",
-           "make_kernel"]
+__all__ = ["Candidate", "Decision", "SessionView", "Status", "Verifier", "ConsistencyConfig", "ConsistencyVerifier",
+           "between_jacobians", "RobustKernelVerifier", "closure_factor", "make_kernel"]

@@ -53,6 +53,11 @@ class ConsistencyConfig(BaseModel):
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
                                      description="A candidate still pending after this many reviews is rejected.")
+    weak_gate_ratio: float = Field(default=9.0, gt=0, description="A gate is weak when the prediction's variance "
+                                   "exceeds this multiple of the measurement's along some direction.")
+    min_support: int = Field(default=3, ge=1, description="A weak-gated candidate needs a mutually consistent set "
+                             "of at least this many candidates (itself included).")
+    max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
     default_kernel: str = Field(default="cauchy")
 
 
@@ -95,6 +100,7 @@ class ConsistencyVerifier(Verifier):
         self._pending: list[int] = []
         self._reviews = 0
         self._marginals: tuple[int, dict[int, np.ndarray]] = (-1, {})
+        self._pairs: dict[tuple[int, int], bool] = {}
 
     # ------------------------------------------------------------------------------------- interface
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
@@ -145,57 +151,78 @@ class ConsistencyVerifier(Verifier):
         return cache[key]
 
     def _judge_pending(self, view: SessionView) -> list[Decision]:
-        changes: list[Decision] = []
-        passed: list[tuple[int, float]] = []
-        still: list[int] = []
+        changes: list[Decision | None] = []
+        weak: list[tuple[int, float, float]] = []
         for index in self._pending:
             entry = self._entries[index]
             entry.reviews += 1
-            _, _, d2 = self.innovation(entry.candidate, view)
+            c = entry.candidate
+            _, S, d2 = self.innovation(c, view)
             if d2 > self.gate:
                 changes.append(self._set(entry, Status.REJECTED,
-                                         f"{_who(entry.candidate)}: d²={d2:.1f} > χ²(6, {self.config.gate_probability})"
+                                         f"{_who(c)}: d²={d2:.1f} > χ²(6, {self.config.gate_probability})"
                                          f"={self.gate:.1f} against the current estimate"))
+                continue
+            # Gate power: the prediction's variance relative to the measurement's (1 = as certain as it).
+            ratio = float(np.max(np.linalg.eigvals(np.linalg.solve(entry.R, S - entry.R)).real))
+            if ratio <= self.config.weak_gate_ratio:
+                changes.append(self._accept(entry, view, f"d²={d2:.1f} ≤ χ²(6, {self.config.gate_probability})="
+                                            f"{self.gate:.1f}, prediction/measurement variance {ratio:.1f}"))
             else:
-                passed.append((index, d2))
-        if len(passed) > 1:
-            clique = self._max_clique([i for i, _ in passed], view)
-        else:
-            clique = [i for i, _ in passed]
-        for index, d2 in passed:
-            entry = self._entries[index]
-            if index in clique:
-                kernel = self._kernel(entry, view)
-                name, parameter = kernel.name, kernel.parameter
-                extra = f", in a consistent set of {len(clique)}" if len(passed) > 1 else ""
-                changes.append(self._set(entry, Status.ACCEPTED,
-                                         f"{_who(entry.candidate)}: d²={d2:.1f} ≤ χ²(6, "
-                                         f"{self.config.gate_probability})={self.gate:.1f}{extra}; behind a {name} "
-                                         f"kernel (k={parameter:g})", kernel))
-            elif entry.reviews >= self.config.max_pending_reviews:
-                changes.append(self._set(entry, Status.REJECTED,
-                                         f"{_who(entry.candidate)}: still inconsistent with the largest consistent "
-                                         f"set after {entry.reviews} reviews"))
-            else:
-                still.append(index)
-                changes.append(self._set(entry, Status.PENDING,
-                                         f"{_who(entry.candidate)}: d²={d2:.1f} passes the gate but conflicts with "
-                                         f"a larger consistent set of {len(clique)} candidates; kept pending"))
+                weak.append((index, d2, ratio))
+        still: list[int] = []
+        if weak:
+            support = [i for i, e in self._entries.items() if e.status is Status.ACCEPTED
+                       and e.batch >= self._reviews - self.config.max_pending_reviews]
+            pool = [i for i, _, _ in weak] + support[-self.config.max_support:]
+            clique = set(self._max_clique(pool, view))
+            for index, d2, ratio in weak:
+                entry = self._entries[index]
+                why = (f"d²={d2:.1f} ≤ {self.gate:.1f} but a weak gate (prediction/measurement variance "
+                       f"{ratio:.0f} > {self.config.weak_gate_ratio:g})")
+                if index in clique and len(clique) >= self.config.min_support:
+                    changes.append(self._accept(entry, view, f"{why}; in a mutually consistent set of "
+                                                f"{len(clique)} (PCM maximum clique over {len(pool)})"))
+                elif entry.reviews >= self.config.max_pending_reviews:
+                    changes.append(self._set(entry, Status.REJECTED,
+                                             f"{_who(entry.candidate)}: {why}; no consistent set of "
+                                             f"{self.config.min_support} after {entry.reviews} reviews (largest "
+                                             f"{len(clique)}{' without it' if index not in clique else ''})"))
+                else:
+                    still.append(index)
+                    changes.append(self._set(entry, Status.PENDING,
+                                             f"{_who(entry.candidate)}: {why}; waiting for a consistent set of "
+                                             f"{self.config.min_support} (largest now {len(clique)})"))
         self._pending = still
         return [c for c in changes if c is not None]
+
+    def _accept(self, entry: _Entry, view: SessionView, why: str) -> Decision:
+        kernel = self._kernel(entry, view)
+        return self._set(entry, Status.ACCEPTED,
+                         f"{_who(entry.candidate)}: {why}; behind a {kernel.name} kernel (k={kernel.parameter:g})",
+                         kernel)
+
+    def _pair(self, i: Candidate, j: Candidate, view: SessionView) -> bool:
+        key = (i.index, j.index)
+        found = self._pairs.get(key)
+        if found is None:
+            found = self._pairs[key] = self.pair_consistent(i, j, view)[0]
+        return found
 
     def pair_consistent(self, i: Candidate, j: Candidate, view: SessionView) -> tuple[bool, float]:
         """PCM's test: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within the χ² gate, with the
         covariance of both measurements (the estimate's own uncertainty along the cycle is neglected: for
         competing hypotheses of one edge it is zero)."""
         est = view.pose_estimate
-        cycle = (i.T_from_to.compose(est(i.key_to).between(est(j.key_to))).compose(j.T_from_to.inverse())
-                 .compose(est(j.key_from).between(est(i.key_from))))
+        B = est(i.key_to).between(est(j.key_to))
+        A = est(j.key_from).between(est(i.key_from))
+        zj_inv = j.T_from_to.inverse()
+        cycle = i.T_from_to.compose(B).compose(zj_inv).compose(A)
         e = gtsam.Pose3.Logmap(cycle)
-        Ri, Rj = self._entries[i.index].R, self._entries[j.index].R
-        # z_j⁻¹ enters the cycle after z_i and the b-leg: transport its covariance into the cycle frame.
-        A = (i.T_from_to.compose(est(i.key_to).between(est(j.key_to)))).AdjointMap()
-        S = Ri + A @ Rj @ A.T
+        # Right-perturbation of z_i and z_j moved to the cycle's right end.
+        Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
+        Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
+        S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
         d2 = float(e @ np.linalg.solve(S, e))
         return d2 <= self.gate, d2
 
@@ -205,7 +232,7 @@ class ConsistencyVerifier(Verifier):
         adj = [set() for _ in range(n)]
         for p in range(n):
             for q in range(p + 1, n):
-                if self.pair_consistent(cands[p], cands[q], view)[0]:
+                if self._pair(cands[p], cands[q], view):
                     adj[p].add(q)
                     adj[q].add(p)
         best: list[int] = []
@@ -246,10 +273,13 @@ class ConsistencyVerifier(Verifier):
         for entry in list(self._entries.values()):
             if entry.status is not Status.RETRACTED:
                 continue
-            _, _, d2 = self.innovation(entry.candidate, view)
-            if d2 <= self.gate:
+            c = entry.candidate
+            e, _, _ = between_jacobians(view.pose_estimate(c.key_from), view.pose_estimate(c.key_to), c.T_from_to)
+            r2 = float(e @ entry.info @ e)
+            if r2 <= self.gate:
                 changes.append(self._set(entry, Status.ACCEPTED,
-                                         f"{_who(entry.candidate)}: re-admitted: d²={d2:.1f} ≤ {self.gate:.1f}",
+                                         f"{_who(c)}: re-admitted: fits the estimate again, whitened residual² "
+                                         f"{r2:.1f} ≤ {self.gate:.1f}",
                                          self._kernel(entry, view)))
         return changes
 

@@ -1,0 +1,202 @@
+"""The consistency verifier and the outlier injection it is benchmarked with."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from backend.io.graphs import Edge, PoseGraph
+from backend.replay import parse_factors, wire_pose
+from backend.session import Session
+from backend.verification import ConsistencyConfig, ConsistencyVerifier, between_jacobians
+
+
+def _load_outliers():
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "outliers.py"
+    spec = importlib.util.spec_from_file_location("outliers", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("outliers", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+outliers = _load_outliers()
+
+
+def _random_pose(rng) -> gtsam.Pose3:
+    return gtsam.Pose3.Expmap(rng.normal(size=6) * np.array([1, 1, 1, 3, 3, 3]))
+
+
+def test_between_jacobians_match_numerical_derivatives():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        Ta, Tb = _random_pose(rng), _random_pose(rng)
+        z = Ta.between(Tb).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3))
+        e, Ha, Hb = between_jacobians(Ta, Tb, z)
+        np.testing.assert_allclose(e, gtsam.BetweenFactorPose3(1, 2, z, gtsam.noiseModel.Unit.Create(6))
+                                   .unwhitenedError(_values(Ta, Tb)), atol=1e-9)
+        eps = 1e-6
+        for H, which in ((Ha, 0), (Hb, 1)):
+            numeric = np.zeros((6, 6))
+            for k in range(6):
+                d = np.zeros(6)
+                d[k] = eps
+                plus = [Ta, Tb]
+                minus = [Ta, Tb]
+                plus[which] = plus[which].compose(gtsam.Pose3.Expmap(d))
+                minus[which] = minus[which].compose(gtsam.Pose3.Expmap(-d))
+                numeric[:, k] = (between_jacobians(*plus, z)[0] - between_jacobians(*minus, z)[0]) / (2 * eps)
+            np.testing.assert_allclose(H, numeric, atol=1e-6)
+
+
+def _values(Ta, Tb):
+    v = gtsam.Values()
+    v.insert(1, Ta)
+    v.insert(2, Tb)
+    return v
+
+
+# ------------------------------------------------------------------------------------- a synthetic square walk
+SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])
+INFO = np.diag(1 / SIGMAS**2)
+
+
+def _truth(n: int) -> list[gtsam.Pose3]:
+    """A robot driving laps of a 10 m square, one pose per metre, in the plane."""
+    poses = [gtsam.Pose3()]
+    for k in range(1, n):
+        step = gtsam.Pose3(gtsam.Rot3.Rz(np.pi / 2 if k % 10 == 0 else 0.0), np.array([1.0, 0, 0]))
+        poses.append(poses[-1].compose(step))
+    return poses
+
+
+def _graph(n: int = 60, seed: int = 0) -> PoseGraph:
+    rng = np.random.default_rng(seed)
+    truth = _truth(n)
+    edges = []
+    for k in range(1, n):
+        noise = gtsam.Pose3.Expmap(rng.normal(size=6) * SIGMAS * 0.5)
+        edges.append(Edge(k - 1, k, truth[k - 1].between(truth[k]).compose(noise), INFO))
+    for k in range(40, n):  # true closures onto the first lap (a lap is 40 poses)
+        edges.append(Edge(k - 40, k, truth[k - 40].between(truth[k]), INFO))
+    g = PoseGraph("square", planar=False, edges=edges, initial={i: p for i, p in enumerate(truth)},
+                  has_vertices=True)
+    return g
+
+
+def _closure(i: int, j: int, z: gtsam.Pose3, fid: str) -> dict:
+    return {"type": "loop_closure", "from": f"r/{i}", "to": f"r/{j}", "measured": wire_pose(z),
+            "information": INFO.tolist(), "id": fid}
+
+
+def _run(batches, verifier=None) -> Session:
+    session = Session("t", verifier=verifier or ConsistencyVerifier())
+    for b in batches:
+        session.apply(parse_factors(b.factors))
+    return session
+
+
+def _status(session: Session) -> dict[str, str]:
+    return {r.spec.id: r.status for r in session.records if r.candidate is not None}
+
+
+def _with_extra(graph: PoseGraph, extra: dict[int, list[dict]]):
+    batches, _ = outliers.labelled_stream(graph, "random", 0.0, 0)
+    for b in batches:
+        b.factors.extend(extra.get(b.index, []))
+    return batches
+
+
+def test_gross_false_closure_rejected_true_accepted():
+    g = _graph()
+    truth = _truth(60)
+    false = _closure(5, 45, gtsam.Pose3(gtsam.Rot3.Rz(2.0), np.array([0.3, 0.2, 0])), "false-x")
+    status = _status(_run(_with_extra(g, {45: [false]})))
+    assert status["false-x"] == "rejected"
+    trues = [v for k, v in status.items() if k.startswith("true-")]
+    assert trues and all(v == "accepted" for v in trues)
+    assert truth  # the walk exists
+
+
+def test_group_of_consistent_false_closures_refused_together():
+    g = _graph()
+    truth = _truth(60)
+    D = gtsam.Pose3(gtsam.Rot3.Rz(0.8), np.array([3.0, -2.0, 0]))  # stretch 45..59 claimed 3.6 m off
+    extra = {}
+    for m, j in enumerate(range(45, 57)):
+        i = j - 40 + 2  # wrong stretch, consistent among themselves
+        z = truth[i].inverse().compose(D).compose(truth[j])
+        extra.setdefault(j, []).append(_closure(i, j, z, f"false-g0-{m}"))
+    status = _status(_run(_with_extra(g, extra)))
+    group = [v for k, v in status.items() if k.startswith("false-")]
+    assert len(group) == 12 and all(v == "rejected" for v in group)
+    assert all(v == "accepted" for k, v in status.items() if k.startswith("true-"))
+
+
+def test_accepted_closure_retracted_when_it_stops_fitting():
+    g = _graph()
+    truth = _truth(60)
+    # A subtle false closure that passes the gate on its own (0.4 m off, inside the drift), then is
+    # contradicted by the true closures that follow it.
+    z = truth[2].between(truth[42]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.4, 0])))
+    session = _run(_with_extra(g, {42: [_closure(2, 42, z, "false-subtle")]}))
+    history = [d.status for d in session.decisions if d.id == "false-subtle"]
+    assert "accepted" in history and "retracted" in history[history.index("accepted"):]
+    assert _status(session)["false-subtle"] != "accepted"
+
+
+def test_same_stream_same_decisions():
+    g = _graph()
+    batches, _ = outliers.labelled_stream(g, "random", 0.5, 3)
+    a = [(d.id, d.status, d.reason) for d in _run(batches).decisions]
+    b = [(d.id, d.status, d.reason) for d in _run(batches).decisions]
+    assert a == b and a
+
+
+# ------------------------------------------------------------------------------------------- outlier injection
+@pytest.mark.parametrize("policy", outliers.POLICIES)
+def test_injection_properties(policy):
+    g = _graph(80)
+    batches, info = outliers.labelled_stream(g, policy, 0.5, 11)
+    assert info.true_closures == 40
+    assert info.false_closures == 20
+    again, info2 = outliers.labelled_stream(g, policy, 0.5, 11)
+    assert [f.id for f in info.false] == [f.id for f in info2.false]
+    closures = [(b.index, f) for b in batches for f in b.factors if f["type"] == "loop_closure"]
+    assert sum(1 for _, f in closures if f["id"].startswith("true-")) == 40
+    falses = [(k, f) for k, f in closures if f["id"].startswith("false-")]
+    assert len(falses) == 20
+    for k, f in falses:
+        i, j = int(f["from"].split("/")[1]), int(f["to"].split("/")[1])
+        assert i < j == k  # carried by the batch that adds its later pose
+        assert np.allclose(f["information"], INFO)
+    if policy.endswith("group"):
+        sizes = [len(v) for v in info.groups.values()]
+        assert sum(sizes) == 20 and all(10 <= s <= 20 for s in sizes)
+        for members in info.groups.values():  # consecutive stretches a+m -> b+m
+            assert all(b.i - a.i == 1 and b.j - a.j == 1 for a, b in zip(members, members[1:], strict=False))
+    if policy == "local":
+        assert all(outliers.LOCAL_GAP[0] <= f.j - f.i <= outliers.LOCAL_GAP[1] for f in info.false)
+    assert outliers.labelled_stream(g, policy, 7, 1)[1].false_closures == 7  # absolute count
+
+
+def test_group_closures_are_mutually_consistent():
+    g = _graph(80)
+    ref = g.initial
+    _, info = outliers.labelled_stream(g, "random-group", 20, 5, reference=ref)
+    f = info.false
+    # cycle z_0 · (b_0 -> b_k) · z_k⁻¹ · (a_k -> a_0) is identity up to the injected noise
+    for k in range(1, len(f)):
+        cycle = (f[0].T_i_j.compose(ref[f[0].j].between(ref[f[k].j])).compose(f[k].T_i_j.inverse())
+                 .compose(ref[f[k].i].between(ref[f[0].i])))
+        assert np.linalg.norm(gtsam.Pose3.Logmap(cycle)) < 0.5
+
+
+def test_config_thresholds_are_chi2_quantiles():
+    v = ConsistencyVerifier(ConsistencyConfig(gate_probability=0.99))
+    assert v.gate == pytest.approx(16.81, abs=0.01)
