@@ -12,6 +12,7 @@ The session is not thread-safe; the service serialises writers per session (see 
 
 from __future__ import annotations
 
+import bisect
 import logging
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -688,13 +689,12 @@ class Session:
         self._stamps.update(plan.new_stamps)
         for key in plan.created:
             state = self._robots.setdefault(key.robot, _RobotState())
-            state.indices.append(key.index)
-            if key.index > state.latest_index:
+            if key.index > state.latest_index:  # the usual case: poses arrive in index order
+                state.indices.append(key.index)
                 state.latest_index = key.index
                 state.latest_key = self.codec.pose(key)
-        for state in self._robots.values():
-            if any(a > b for a, b in zip(state.indices, state.indices[1:], strict=False)):
-                state.indices.sort()
+            else:
+                bisect.insort(state.indices, key.index)
 
     def _refresh_latest(self, robots: Iterable[str]) -> dict[str, tuple[PoseKey, gtsam.Pose3]]:
         self._mark_all_stale()

@@ -38,7 +38,7 @@ class Pose3In(_Strict):
     _pose: Any = PrivateAttr(default=None)
 
     def to_gtsam(self) -> gtsam.Pose3:
-        return self._pose
+        return self.__pydantic_private__["_pose"]
 
     @model_validator(mode="after")
     def _unit_quaternion(self) -> Pose3In:
@@ -90,7 +90,8 @@ class PoseUncertainty(_Strict):
 
     @property
     def noise_model(self) -> gtsam.noiseModel.Base:
-        return self._noise
+        # Read the private slot directly: pydantic's __getattr__ costs ~1.7 us per access on the hot path.
+        return self.__pydantic_private__["_noise"]
 
 
 def _pose_noise(name: str, value: Any) -> gtsam.noiseModel.Base:
@@ -186,7 +187,7 @@ class _Relative(PoseUncertainty):
 
     @property
     def T_from_to(self) -> gtsam.Pose3:
-        return self._measured
+        return self.__pydantic_private__["_measured"]
 
     def stamps(self) -> dict[str, float]:
         out = {}
@@ -214,7 +215,7 @@ class PriorFactor(_FactorBase, PoseUncertainty):
 
     @property
     def T_world_body(self) -> gtsam.Pose3:
-        return self._pose
+        return self.__pydantic_private__["_pose"]
 
     def keys(self) -> tuple[str, ...]:
         return (self.key,)
@@ -273,7 +274,7 @@ class PositionFactor(_FactorBase):
 
     @property
     def noise_model(self) -> gtsam.noiseModel.Base:
-        return self._noise
+        return self.__pydantic_private__["_noise"]
 
     def keys(self) -> tuple[str, ...]:
         return (self.key,)

@@ -53,6 +53,12 @@ def closure_factor(candidate: Candidate, kernel: RobustKernel | None) -> gtsam.N
 
 
 @lru_cache(maxsize=64)
+def _kernel_spec(name: str, parameter: float | None) -> RobustKernel:
+    """One (immutable by convention) kernel spec per choice: building a pydantic model per closure is costly."""
+    return RobustKernel(name=name, parameter=parameter)
+
+
+@lru_cache(maxsize=64)
 def _accept_reason(name: str, parameter: float | None) -> str:
     kernel_text = "no robust kernel" if parameter is None else f"a robust {name} kernel (k={parameter:g})"
     return f"accepted without verification by the default verifier, with {kernel_text}"
@@ -72,6 +78,6 @@ class RobustKernelVerifier(Verifier):
         decisions = []
         for c in candidates:
             name, parameter, _ = make_kernel(c.spec.kernel, self.default_kernel)
-            kernel = RobustKernel(name=name, parameter=parameter)
+            kernel = _kernel_spec(name, parameter)
             decisions.append(Decision(c, Status.ACCEPTED, self._reason(name, parameter), kernel))
         return decisions
