@@ -52,6 +52,8 @@ class SessionPublic(_Out):
     durable: bool
     log_entries: int
     restore_s: float = Field(description="Seconds the host took to restore the session from its log.")
+    error: float | None = Field(default=None, description="The graph's error (GTSAM's 0.5·Σ whitened residual², "
+                                "robust kernels included) at the current estimate.")
     config: SessionConfig
 
 

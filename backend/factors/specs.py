@@ -284,7 +284,9 @@ class PositionFactor(_FactorBase):
 
 
 class ImuParams(_Strict):
-    """Continuous-time IMU noise and gravity (SI units); used by the preintegration."""
+    """A robot's IMU: continuous-time noise, bias model, gravity, mounting, and the input limits (SI units).
+
+    Sent once per robot, on its first ``imu`` factor (later factors may omit it or repeat it unchanged)."""
 
     accel_noise_density: float = Field(default=2.0e-3, gt=0, allow_inf_nan=False,
                                        description="m/s²/√Hz")
@@ -293,23 +295,105 @@ class ImuParams(_Strict):
     gyro_bias_random_walk: float = Field(default=2.0e-5, gt=0, allow_inf_nan=False, description="rad/s²/√Hz")
     integration_sigma: float = Field(default=1e-8, gt=0, allow_inf_nan=False,
                                      description="m/s/√Hz, integration uncertainty")
-    gravity: list[FiniteFloat] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3, description="m/s²")
+    gravity: list[FiniteFloat] = Field(default=[0.0, 0.0, -9.81], min_length=3, max_length=3,
+                                       description="m/s², in the map frame (magnitude and direction)")
+    body_P_sensor: Pose3In | None = Field(default=None, description="Pose of the IMU in the body frame; "
+                                          "identity when omitted.")
+    initial_bias: list[FiniteFloat] = Field(default=[0.0] * 6, min_length=6, max_length=6,
+                                            description="[ax, ay, az, gx, gy, gz] (m/s², rad/s): the bias prior's "
+                                            "mean and the preintegration's linearisation point")
+    bias_prior_sigmas: list[Annotated[float, Field(gt=0, allow_inf_nan=False)]] = Field(
+        default=[0.1, 0.1, 0.1, 0.01, 0.01, 0.01], min_length=6, max_length=6,
+        description="Sigmas of the prior on the first bias state (m/s², rad/s)")
+    velocity_prior_sigma: float = Field(default=100.0, gt=0, allow_inf_nan=False,
+                                        description="m/s: the wide prior on a first velocity the client did not send")
+    max_sample_gap_s: float = Field(default=0.1, gt=0, allow_inf_nan=False,
+                                    description="Longest allowed gap between samples, or between a keyframe stamp "
+                                    "and the nearest sample; also how far samples may lie outside the interval")
+    max_accel: float = Field(default=400.0, gt=0, allow_inf_nan=False, description="m/s²: larger is rejected")
+    max_gyro: float = Field(default=50.0, gt=0, allow_inf_nan=False, description="rad/s: larger is rejected")
+
+
+class ImuSummary(_Strict):
+    """An on-board preintegration from ``from`` to ``to`` (GTSAM's tangent preintegration convention).
+
+    ``covariance`` is 9x9 in the order [rotation (Log ΔR), Δp, Δv] or 15x15 adding [accelerometer bias,
+    gyroscope bias]; a 9x9 one gets the robot's bias random walk over ``delta_t`` as its bias block.
+    ``bias_jacobian`` (9x6, rows as the covariance, columns [ba, bg]) is d[Log ΔR, Δp, Δv]/d bias at ``bias``;
+    without it the factor applies no first-order bias correction.
+    """
+
+    delta_q_wxyz: list[FiniteFloat] = Field(min_length=4, max_length=4, description="ΔR as a unit quaternion")
+    delta_p: list[FiniteFloat] = Field(min_length=3, max_length=3, description="m, in the from-body frame")
+    delta_v: list[FiniteFloat] = Field(min_length=3, max_length=3, description="m/s, in the from-body frame")
+    delta_t: float = Field(gt=0, allow_inf_nan=False, description="s")
+    covariance: Matrix
+    bias: list[FiniteFloat] = Field(default=[0.0] * 6, min_length=6, max_length=6,
+                                    description="[ax, ay, az, gx, gy, gz] the integration used")
+    bias_jacobian: Matrix | None = None
+
+    _rot: Any = PrivateAttr(default=None)
+    _cov: Any = PrivateAttr(default=None)
+    _H: Any = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _convert(self) -> ImuSummary:
+        self._rot = conv.pose_from_checked([0.0, 0.0, 0.0], self.delta_q_wxyz).rotation()
+        n = 9 if np.size(self.covariance) == 81 or len(self.covariance) == 9 else 15
+        square = conv.as_square(self.covariance, n, "covariance", "covariance")
+        self._cov = conv.check_spd(square, "covariance", "covariance")
+        if self.bias_jacobian is None:
+            self._H = np.zeros((9, 6))
+        else:
+            H = np.asarray(self.bias_jacobian, dtype=float)
+            if H.size != 54:
+                raise InputError("bias_jacobian must be 9x6 (rows [Log ΔR, Δp, Δv], columns [ba, bg])",
+                                 field="bias_jacobian")
+            self._H = H.reshape(9, 6)
+        return self
+
+    @property
+    def delta_R(self) -> gtsam.Rot3:
+        return self.__pydantic_private__["_rot"]
+
+    @property
+    def bias_jacobian_matrix(self) -> np.ndarray:
+        return self.__pydantic_private__["_H"]
+
+    def covariance_matrix(self, params: ImuParams) -> np.ndarray:
+        cov = self.__pydantic_private__["_cov"]
+        if cov.shape == (15, 15):
+            return cov
+        full = np.zeros((15, 15))
+        full[:9, :9] = cov
+        full[9:12, 9:12] = np.eye(3) * params.accel_bias_random_walk**2 * self.delta_t
+        full[12:, 12:] = np.eye(3) * params.gyro_bias_random_walk**2 * self.delta_t
+        return full
 
 
 class ImuFactor(_FactorBase):
-    """Raw IMU samples ``[t, ax, ay, az, gx, gy, gz]`` (s, m/s², rad/s) between two keyframes."""
+    """IMU between two keyframes: raw ``samples`` ``[t, ax, ay, az, gx, gy, gz]`` (s, m/s², rad/s, in the IMU
+    frame), preintegrated on the server, or an on-board ``preintegrated`` summary. Exactly one of them."""
 
     type: Literal["imu"] = "imu"
     from_: KeyStr = Field(alias="from")
     to: KeyStr
-    samples: list[list[FiniteFloat]] = Field(min_length=1)
+    samples: list[list[FiniteFloat]] | None = Field(default=None, min_length=1)
+    preintegrated: ImuSummary | None = None
     params: ImuParams | None = None
     from_stamp: Stamp | None = None
     to_stamp: Stamp | None = None
+    from_velocity: list[FiniteFloat] | None = Field(
+        default=None, min_length=3, max_length=3,
+        description="m/s in the map frame: prior mean of from's velocity when this factor creates that state")
+    from_velocity_sigma: float | None = Field(default=None, gt=0, allow_inf_nan=False,
+                                              description="m/s, the sigma of that prior")
 
     @field_validator("samples")
     @classmethod
-    def _samples_well_formed(cls, samples: list[list[float]]) -> list[list[float]]:
+    def _samples_well_formed(cls, samples: list[list[float]] | None) -> list[list[float]] | None:
+        if samples is None:
+            return samples
         previous = -math.inf
         for i, s in enumerate(samples):
             if len(s) != 7:
@@ -318,6 +402,14 @@ class ImuFactor(_FactorBase):
                 raise InputError(f"sample timestamps must increase strictly, samples[{i}] has t={s[0]}")
             previous = s[0]
         return samples
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> ImuFactor:
+        if (self.samples is None) == (self.preintegrated is None):
+            raise InputError("give exactly one of samples (raw) or preintegrated (an on-board summary)")
+        if self.from_ == self.to:
+            raise InputError(f"'from' and 'to' must differ, both are {self.to!r}")
+        return self
 
     def keys(self) -> tuple[str, ...]:
         return (self.from_, self.to)
