@@ -35,6 +35,7 @@ def trajectory_json(session: str, data: dict) -> dict:
 
     The arrays stay numpy arrays; :func:`api.responses.dumps` writes them natively (NaN stamps as null)."""
     robots = {}
+    imu = data.get("imu", {})
     for robot, (indices, rows, stamps) in data["robots"].items():
         rows = np.asarray(rows, dtype=float).reshape(-1, 12)
         robots[robot] = {
@@ -43,7 +44,16 @@ def trajectory_json(session: str, data: dict) -> dict:
             "q_wxyz": _quaternions(rows),
             "stamps": np.asarray(stamps, dtype=float),
         }
+        if robot in imu:  # (N, 3) m/s and (N, 6) [ax, ay, az, gx, gy, gz]; NaN rows become null
+            velocities, biases = imu[robot]
+            robots[robot]["velocity"] = _rows_or_null(velocities)
+            robots[robot]["bias"] = _rows_or_null(biases)
     return {"session": session, "version": data["version"], "robots": robots}
+
+
+def _rows_or_null(array: np.ndarray) -> list:
+    array = np.asarray(array, dtype=float)
+    return [None if np.isnan(row[0]) else row.tolist() for row in array]
 
 
 def single_robot(data: dict, robot: str | None) -> tuple[str, RobotArrays] | None:

@@ -135,6 +135,12 @@ class RobotTrajectory(_Out):
     t: list[list[float]] = Field(description="(N, 3) translations, metres.")
     q_wxyz: list[list[float]] = Field(description="(N, 4) unit quaternions [w, x, y, z], w >= 0.")
     stamps: list[float | None] = Field(description="(N,) seconds; null where the client sent no stamp.")
+    velocity: list[list[float] | None] | None = Field(
+        default=None, description="Robots with imu factors: (N, 3) velocity, m/s in the map frame; null rows for "
+        "keyframes without IMU states.")
+    bias: list[list[float] | None] | None = Field(
+        default=None, description="Robots with imu factors: (N, 6) IMU bias [ax, ay, az, gx, gy, gz] (m/s², "
+        "rad/s); null rows for keyframes without IMU states.")
 
 
 class TrajectoryPublic(_Out):
@@ -224,14 +230,32 @@ FACTOR_EXAMPLES: dict[str, dict[str, Any]] = {
         }]},
     },
     "imu": {
-        "summary": "imu: raw samples between two keyframes, preintegrated on the server",
+        "summary": "imu: raw samples between two keyframes, preintegrated on the server (robot1's first imu "
+                   "factor, so it carries the robot's IMU parameters and the first velocity's prior)",
         "value": {"factors": [{
             "type": "imu", "id": "robot1-imu-1", "from": "robot1/0", "to": "robot1/1",
             "from_stamp": 0.0, "to_stamp": 0.1,
             "samples": [[0.00, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0], [0.05, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0],
                         [0.10, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0]],
+            "from_velocity": [0.0, 0.0, 0.0], "from_velocity_sigma": 0.1,
             "params": {"accel_noise_density": 2e-3, "gyro_noise_density": 1.7e-4,
-                       "gravity": [0.0, 0.0, -9.81]},
+                       "accel_bias_random_walk": 3e-3, "gyro_bias_random_walk": 2e-5,
+                       "integration_sigma": 1e-8, "gravity": [0.0, 0.0, -9.81],
+                       "body_P_sensor": {"t": [0.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]},
+                       "initial_bias": [0.0] * 6, "bias_prior_sigmas": [0.1, 0.1, 0.1, 0.01, 0.01, 0.01],
+                       "max_sample_gap_s": 0.1},
+        }]},
+    },
+    "imu_preintegrated": {
+        "summary": "imu with an on-board preintegration (dR, dp, dv, dt, 9x9 covariance, bias used); creates "
+                   "robot1/9 at the IMU prediction",
+        "value": {"factors": [{
+            "type": "imu", "id": "robot1-imu-pre-1", "from": "robot1/1", "to": "robot1/9", "to_stamp": 0.2,
+            "preintegrated": {
+                "delta_q_wxyz": [1.0, 0.0, 0.0, 0.0], "delta_p": [0.0, 0.0, 0.0], "delta_v": [0.0, 0.0, 0.0],
+                "delta_t": 0.1, "bias": [0.0] * 6,
+                "covariance": [[1e-6 if i == j else 0.0 for j in range(9)] for i in range(9)],
+            },
         }]},
     },
     "batch": {

@@ -246,7 +246,10 @@ class SessionManager:
             return data
         if robot not in data["robots"]:
             raise errors.NotFoundError(f"session {name!r} has no robot {robot!r}", field="robot")
-        return {"version": data["version"], "robots": {robot: data["robots"][robot]}}
+        view = {"version": data["version"], "robots": {robot: data["robots"][robot]}}
+        if robot in data.get("imu", {}):
+            view["imu"] = {robot: data["imu"][robot]}
+        return view
 
     # ---------------------------------------------------------------------------------------- events
     async def _watch(self, handle: SessionHandle, period_s: float = 0.25) -> None:

@@ -23,6 +23,7 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, Field
 
+from backend import imu
 from backend.conventions import KeyCodec, PoseKey
 from backend.errors import (
     ConflictError,
@@ -35,6 +36,7 @@ from backend.errors import (
 from backend.factors.specs import (
     BetweenFactor,
     ImuFactor,
+    ImuParams,
     LoopClosureFactor,
     PositionFactor,
     PriorFactor,
@@ -88,6 +90,7 @@ class FactorRecord:
     slot: int | None = None  # index in iSAM2's factor list while active
     candidate: Candidate | None = None
     kernel: RobustKernel | None = None  # an accepted closure's kernel, as the verifier chose it
+    role: str | None = None  # an imu factor's auxiliary prior: "velocity_prior" or "bias_prior"
 
     @property
     def active(self) -> bool:
@@ -231,6 +234,9 @@ class Session:
         self._known: set[int] = set()
         self._anchored: set[int] = set()  # pose keys that carry a prior
         self._stamps: dict[int, float] = {}
+        self._imu_params: dict[str, ImuParams] = {}  # per robot, from its first imu factor
+        self._imu_keys: set[int] = set()  # pose keys that have velocity and bias states
+        self._imu_cache: tuple[int, dict] | None = None
         self._decisions: list[DecisionEvent] = []
         self._batches = 0
         self._key_memo: dict[str, tuple[PoseKey, int]] = {}
@@ -348,6 +354,40 @@ class Session:
         self._arrays = (self.version, out)
         return out
 
+    def imu_arrays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per robot with IMU states ``(velocities (N,3) m/s map frame, biases (N,6) [ax, ay, az, gx, gy, gz])``,
+        rows as in :meth:`trajectory_arrays`, NaN for keyframes without IMU states."""
+        if self._imu_cache is not None and self._imu_cache[0] == self.version:
+            return self._imu_cache[1]
+        values = self.estimate() if self._imu_keys else None
+        out = {}
+        for robot, state in self._robots.items():
+            if robot not in self._imu_params:
+                continue
+            n = len(state.indices)
+            velocities, biases = np.full((n, 3), np.nan), np.full((n, 6), np.nan)
+            for row, index in enumerate(state.indices):
+                key = PoseKey(robot, index)
+                if self.codec.pose(key) in self._imu_keys:
+                    velocities[row] = values.atPoint3(self.codec.velocity(key))
+                    biases[row] = values.atConstantBias(self.codec.bias(key)).vector()
+            out[robot] = (velocities, biases)
+        self._imu_cache = (self.version, out)
+        return out
+
+    def velocity(self, key: PoseKey) -> np.ndarray:
+        """Velocity (m/s, map frame) of a keyframe with IMU states."""
+        gkey = self._existing(key)
+        if gkey not in self._imu_keys:
+            raise NotFoundError(f"pose {key} has no IMU states", field="key")
+        return np.asarray(self.estimate().atPoint3(self.codec.velocity(key)))
+
+    def bias(self, key: PoseKey) -> gtsam.imuBias.ConstantBias:
+        gkey = self._existing(key)
+        if gkey not in self._imu_keys:
+            raise NotFoundError(f"pose {key} has no IMU states", field="key")
+        return self.estimate().atConstantBias(self.codec.bias(key))
+
     def trajectory(self, robot: str) -> tuple[list[int], np.ndarray, list[float | None]]:
         """``(indices, T_world_body (N,4,4), stamps)`` of ``robot`` in index order, from the cached estimate."""
         state = self._robot(robot)
@@ -377,6 +417,18 @@ class Session:
     def pose_marginal_covariance(self, gtsam_key: int) -> np.ndarray:
         """6x6 marginal of one pose (cheap for the newest: it sits at the Bayes-tree root)."""
         return self._isam.marginalCovariance(gtsam_key)
+
+    def predicted_pose(self, gtsam_key: int) -> gtsam.Pose3 | None:
+        """Inside ``Verifier.decide``: the initial value of a pose the batch under decision creates, else None."""
+        plan = getattr(self, "_deciding", None)
+        return None if plan is None else plan.initial.get(gtsam_key)
+
+    def relative_factors(self, start: int = 0) -> tuple[int, list[gtsam.BetweenFactorPose3]]:
+        """The between factors (odometry) of records ``start`` on, and the next ``start``; inside
+        ``Verifier.decide`` the batch under decision's between factors follow (not counted in the next start)."""
+        plan = getattr(self, "_deciding", None)
+        records = self._records[start:] + (plan.new_records if plan is not None else [])
+        return len(self._records), [r.gtsam_factor for r in records if isinstance(r.spec, BetweenFactor)]
 
     def accepted_candidates(self) -> list[Candidate]:
         return [r.candidate for r in self._records if r.candidate is not None and r.active]
@@ -465,6 +517,10 @@ class Session:
             raise RuntimeError("export_state needs a fresh checkpoint (call checkpoint() or refine() first)")
         _, values, records = self._checkpoint
         keys = list(values.keys())
+        kinds = [chr(gtsam.Symbol(k).chr()) for k in keys]
+        pose_keys = [k for k, c in zip(keys, kinds, strict=True) if c == "x"]
+        velocity_keys = [k for k, c in zip(keys, kinds, strict=True) if c == "v"]
+        bias_keys = [k for k, c in zip(keys, kinds, strict=True) if c == "b"]
         return {
             "format": 1,
             "name": self.name,
@@ -476,12 +532,18 @@ class Session:
             "checkpoint_id": self._checkpoint_id,
             "records": [
                 (r.index, r.batch, r.spec.model_dump(mode="json", by_alias=True, exclude_none=True), r.status,
-                 r.reason, None if r.kernel is None else r.kernel.model_dump(), r.active)
+                 r.reason, None if r.kernel is None else r.kernel.model_dump(), r.active, r.role)
                 for r in self._records
             ],
             "seed_records": [r.index for r in records],
-            "seed_keys": np.array(keys, dtype=np.uint64),
-            "seed_poses": gtsam.utilities.extractPose3(values).reshape(-1, 12) if keys else np.zeros((0, 12)),
+            "seed_keys": np.array(pose_keys, dtype=np.uint64),
+            "seed_poses": gtsam.utilities.extractPose3(values).reshape(-1, 12) if pose_keys else np.zeros((0, 12)),
+            # Velocities (Point3) and biases as plain numbers: float64 round-trips bit-exactly.
+            "seed_velocity_keys": np.array(velocity_keys, dtype=np.uint64),
+            "seed_velocities": (gtsam.utilities.extractPoint3(values).reshape(-1, 3) if velocity_keys
+                                else np.zeros((0, 3))),
+            "seed_bias_keys": np.array(bias_keys, dtype=np.uint64),
+            "seed_biases": np.array([values.atConstantBias(k).vector() for k in bias_keys]).reshape(-1, 6),
             "decisions": [tuple(vars(d).values()) for d in self._decisions],
             "stamps": dict(self._stamps),
             "robot_indices": {name: state.indices[:] for name, state in self._robots.items()},
@@ -497,15 +559,24 @@ class Session:
         for robot in state["robots"]:
             session.codec.slot(robot)
         specs = parse_factors([row[2] for row in state["records"]])
-        for (index, batch, _, status, reason, kernel, _active), spec in zip(state["records"], specs, strict=True):
-            record = FactorRecord(index, spec, batch, status, reason)
+        session._stamps = dict(state["stamps"])
+        for spec in specs:  # a robot's IMU parameters are those of its first imu factor
+            if isinstance(spec, ImuFactor) and spec.params is not None:
+                session._imu_params.setdefault(PoseKey.parse(spec.from_).robot, spec.params)
+        for row, spec in zip(state["records"], specs, strict=True):
+            index, batch, _, status, reason, kernel = row[:6]
+            role = row[7] if len(row) > 7 else None
+            record = FactorRecord(index, spec, batch, status, reason, role=role)
+            if isinstance(spec, ImuFactor) and role is None:
+                for text in (spec.from_, spec.to):
+                    session._imu_keys.add(session.codec.pose(PoseKey.parse(text)))
             plan_key = _BatchPlan(session, [])
             plan_key.describe(spec, record)
             if kernel is not None:
                 record.kernel = RobustKernel(**kernel)
                 record.gtsam_factor = closure_factor(record.candidate, record.kernel)
             session._records.append(record)
-            if spec.id is not None:
+            if spec.id is not None and role is None:
                 session._by_id[spec.id] = record
         for robot, indices in state["robot_indices"].items():
             robot_state = session._robots[robot] = _RobotState(indices=list(indices))
@@ -514,7 +585,6 @@ class Session:
             session._known.update(session.codec.pose(PoseKey(robot, i)) for i in indices)
         session._anchored = {session.codec.pose(PoseKey.parse(r.spec.key)) for r in session._records
                              if isinstance(r.spec, PriorFactor)}
-        session._stamps = dict(state["stamps"])
         session._decisions = [DecisionEvent(*row) for row in state["decisions"]]
         session._batches = state["batches"]
         seed = [session._records[i] for i in state["seed_records"]]
@@ -524,6 +594,13 @@ class Session:
         values = gtsam.Values()
         for key, row in zip(state["seed_keys"].tolist(), state["seed_poses"], strict=True):
             values.insert(int(key), _pose_from_row(row))
+        for key, row in zip(np.asarray(state.get("seed_velocity_keys", [])).tolist(),
+                            state.get("seed_velocities", []), strict=True):
+            values.insert(int(key), np.array(row, dtype=float))
+        for key, row in zip(np.asarray(state.get("seed_bias_keys", [])).tolist(),
+                            state.get("seed_biases", []), strict=True):
+            row = np.asarray(row, dtype=float)
+            values.insert(int(key), gtsam.imuBias.ConstantBias(row[:3], row[3:]))
         session._checkpoint = (graph, values, seed)
         session._checkpoint_id = state["checkpoint_id"]
         session._rebuild()
@@ -549,7 +626,11 @@ class Session:
     def _decide(self, plan: _BatchPlan) -> list[Decision]:
         if not plan.candidates:
             return []
-        decisions = self.verifier.decide(plan.candidates, self)
+        self._deciding = plan  # read by predicted_pose / relative_factors during decide only
+        try:
+            decisions = self.verifier.decide(plan.candidates, self)
+        finally:
+            self._deciding = None
         if len(decisions) != len(plan.candidates):
             raise RuntimeError(f"verifier {self.verifier.name} returned {len(decisions)} decisions "
                                f"for {len(plan.candidates)} candidates")
@@ -574,7 +655,7 @@ class Session:
         theta = gtsam.Values(self._isam.getLinearizationPoint())
         for key in update.values.keys():
             if not theta.exists(key):
-                theta.insert(key, update.values.atPose3(key))
+                _copy_value(update.values, theta, key)
         gone = {id(r) for r in update.removed}
         previous = self._active_records()
         before = [r for r in previous if id(r) not in gone]
@@ -600,9 +681,10 @@ class Session:
         constrained = gtsam.KeyGroupMap()
         for robot, state in self._robots.items():
             for index in state.indices[-NEWEST_LAST:]:
-                key = self.codec.pose(PoseKey(robot, index))
-                if values.exists(key):
-                    constrained.insert2(key, 1)
+                pose_key = PoseKey(robot, index)
+                for key in (self.codec.pose(pose_key), self.codec.velocity(pose_key), self.codec.bias(pose_key)):
+                    if values.exists(key):
+                        constrained.insert2(key, 1)
         return constrained
 
     def _escalate_after_failure(self) -> None:
@@ -679,7 +761,7 @@ class Session:
         self._batches = batch
         for record in plan.new_records:
             self._records.append(record)
-            if record.spec.id is not None:
+            if record.spec.id is not None and record.role is None:
                 self._by_id[record.spec.id] = record
             if record.candidate is not None:
                 self._log_decision(record)
@@ -687,6 +769,8 @@ class Session:
             self._known.add(gkey)
         self._anchored.update(plan.new_anchors)
         self._stamps.update(plan.new_stamps)
+        self._imu_params.update(plan.new_imu_params)
+        self._imu_keys.update(plan.new_imu_keys)
         for key in plan.created:
             state = self._robots.setdefault(key.robot, _RobotState())
             if key.index > state.latest_index:  # the usual case: poses arrive in index order
@@ -751,6 +835,9 @@ class Session:
         """Refuse a retraction that would leave a pose without a 6-DoF path to a prior."""
         if isinstance(record.spec, (LoopClosureFactor, PositionFactor)):
             return
+        if isinstance(record.spec, ImuFactor):
+            raise ConflictError(f"imu factor {record.spec.id!r} cannot be retracted: the velocity and bias states it "
+                                "links would be left unconstrained", field="id")
         adjacency: dict[int, list[int]] = {}
         anchors: set[int] = set()
         for r in self._active_records():
@@ -758,7 +845,8 @@ class Session:
                 continue
             if isinstance(r.spec, PriorFactor):
                 anchors.add(self.codec.pose(PoseKey.parse(r.spec.key)))
-            elif isinstance(r.spec, (BetweenFactor, LoopClosureFactor)):
+            elif isinstance(r.spec, (BetweenFactor, LoopClosureFactor)) or (
+                    isinstance(r.spec, ImuFactor) and r.role is None):
                 a = self.codec.pose(PoseKey.parse(r.spec.from_))
                 b = self.codec.pose(PoseKey.parse(r.spec.to))
                 adjacency.setdefault(a, []).append(b)
@@ -777,6 +865,17 @@ class Session:
             raise ConflictError(
                 f"retracting factor {record.spec.id!r} would leave {len(orphans)} pose(s) such as {example} "
                 "without a prior or a chain of relative factors to one", field="id")
+
+
+def _copy_value(source: gtsam.Values, target: gtsam.Values, key: int) -> None:
+    """Insert ``source``'s value at ``key`` into ``target``: a pose (``x``), velocity (``v``) or bias (``b``)."""
+    kind = chr(gtsam.Symbol(key).chr())
+    if kind == "v":
+        target.insert(key, source.atPoint3(key))
+    elif kind == "b":
+        target.insert(key, source.atConstantBias(key))
+    else:
+        target.insert(key, source.atPose3(key))
 
 
 def _pose_from_row(row: np.ndarray) -> gtsam.Pose3:
@@ -799,6 +898,10 @@ class _BatchPlan:
         self.new_stamps: dict[int, float] = {}
         self.candidates: list[Candidate] = []
         self.touched_robots: dict[str, None] = {}
+        self.initial_imu: dict[int, object] = {}  # velocity (Point3) and bias values of new IMU states
+        self.new_imu_keys: dict[int, PoseKey] = {}  # pose keys whose IMU states this batch creates
+        self.new_imu_params: dict[str, ImuParams] = {}
+        self._aux: list[FactorRecord] = []
 
     # validation ------------------------------------------------------------------------------------
     def validate(self) -> None:
@@ -814,6 +917,10 @@ class _BatchPlan:
             self._validate_one(spec, record, where)
             self.new_records.append(record)
             self.slots.append(record)
+            for aux in self._aux:  # an imu factor's priors on the states it creates, right after it
+                aux.index = next_index + len(self.new_records)
+                self.new_records.append(aux)
+            self._aux = []
             if spec.id is not None:
                 batch_ids[spec.id] = record
 
@@ -862,6 +969,8 @@ class _BatchPlan:
         elif isinstance(spec, PositionFactor):
             record.gtsam_factor = gtsam.GPSFactor(self._key(spec.key, "key")[1],
                                                   np.asarray(spec.position, dtype=float), spec.noise_model)
+        elif isinstance(spec, ImuFactor):
+            self._describe_imu(spec, record)
         else:
             ga, gb = self._key(spec.from_, "from")[1], self._key(spec.to, "to")[1]
             if isinstance(spec, LoopClosureFactor):
@@ -871,9 +980,8 @@ class _BatchPlan:
 
     def _validate_one(self, spec: Spec, record: FactorRecord, where: str) -> None:
         if isinstance(spec, ImuFactor):
-            raise InputError("imu factors are validated but their preintegration is not available in this "
-                             "version; send the motion as a between factor", field=f"{where}.type")
-        if isinstance(spec, PriorFactor):
+            self._validate_imu(spec, record, where)
+        elif isinstance(spec, PriorFactor):
             key, gkey = self._key(spec.key, f"{where}.key")
             if not self._exists(gkey):
                 self._create(key, gkey, spec.T_world_body)
@@ -910,6 +1018,104 @@ class _BatchPlan:
             record.gtsam_factor = gtsam.BetweenFactorPose3(ga, gb, spec.T_from_to, spec.noise_model)
         self._touch(key_a)
         self._touch(key_b)
+
+    # imu ---------------------------------------------------------------------------------------------
+    def _has_imu(self, gkey: int) -> bool:
+        return gkey in self.s._imu_keys or gkey in self.new_imu_keys
+
+    def _robot_imu_params(self, robot: str, spec: ImuFactor, where: str) -> ImuParams:
+        known = self.new_imu_params.get(robot) or self.s._imu_params.get(robot)
+        if spec.params is None:
+            if known is None:
+                raise InputError(f"robot {robot!r} has no IMU parameters yet: its first imu factor must carry "
+                                 "params", field=f"{where}.params")
+            return known
+        if known is None:
+            self.new_imu_params[robot] = spec.params
+            return spec.params
+        if known.model_dump() != spec.params.model_dump():
+            raise InputError(f"robot {robot!r} already has IMU parameters and they differ from these; they are sent "
+                             "once per robot (omit params or repeat them unchanged)", field=f"{where}.params")
+        return known
+
+    def _imu_stamp(self, gkey: int, given: float | None) -> float | None:
+        if given is not None:
+            return given
+        known = self.s._stamps.get(gkey)
+        return self.new_stamps.get(gkey) if known is None else known
+
+    def _preintegration(self, spec: ImuFactor, params: ImuParams, ga: int, gb: int,
+                        where: str) -> gtsam.PreintegratedCombinedMeasurements:
+        t0, t1 = self._imu_stamp(ga, spec.from_stamp), self._imu_stamp(gb, spec.to_stamp)
+        if spec.preintegrated is not None:
+            if t0 is not None and t1 is not None and abs((t1 - t0) - spec.preintegrated.delta_t) > 1e-6:
+                raise InputError(f"preintegrated.delta_t is {spec.preintegrated.delta_t!r} but the keyframe stamps "
+                                 f"are {t1 - t0!r} s apart", field=f"{where}.preintegrated.delta_t")
+            return imu.from_summary(params, spec.preintegrated)
+        for stamp, name, text in ((t0, "from_stamp", spec.from_), (t1, "to_stamp", spec.to)):
+            if stamp is None:
+                raise InputError(f"raw imu samples need the stamp of {text}: send {name} (or the pose's stamp on an "
+                                 "earlier factor)", field=f"{where}.{name}")
+        if not t1 > t0:
+            raise InputError(f"to's stamp {t1!r} must be later than from's stamp {t0!r}", field=f"{where}.to_stamp")
+        acc, gyro, dt = imu.resample(np.asarray(spec.samples, dtype=float), t0, t1, params, f"{where}.samples")
+        return imu.preintegrate(params, acc, gyro, dt)
+
+    def _validate_imu(self, spec: ImuFactor, record: FactorRecord, where: str) -> None:
+        s, codec = self.s, self.s.codec
+        key_a, ga = self._key(spec.from_, f"{where}.from")
+        key_b, gb = self._key(spec.to, f"{where}.to")
+        if key_a.robot != key_b.robot:
+            raise InputError(f"an imu factor links two keyframes of one robot, not {key_a} and {key_b}",
+                             field=f"{where}.to")
+        self._require(ga, key_a, f"{where}.from", "an imu factor")
+        params = self._robot_imu_params(key_a.robot, spec, where)
+        pim = self._preintegration(spec, params, ga, gb, where)
+        va, ba, vb, bb = codec.velocity(key_a), codec.bias(key_a), codec.velocity(key_b), codec.bias(key_b)
+        if not self._has_imu(ga):
+            self.initial_imu[va] = np.asarray(spec.from_velocity or [0.0, 0.0, 0.0], dtype=float)
+            self.initial_imu[ba] = imu.initial_bias(params)
+            self.new_imu_keys[ga] = key_a
+            for role in ("velocity_prior", "bias_prior"):
+                aux = FactorRecord(-1, spec, 0, "applied", "", role=role)
+                self._describe_imu(spec, aux, params)
+                self._aux.append(aux)
+        elif spec.from_velocity is not None:
+            raise InputError(f"from_velocity is the prior of a velocity state this factor creates, but {key_a} has "
+                             "one already", field=f"{where}.from_velocity")
+        velocity_a = self.initial_imu.get(va)
+        if velocity_a is None:
+            velocity_a = s._isam.calculateEstimatePoint3(va)
+        bias_a = self.initial_imu.get(ba)
+        if bias_a is None:
+            bias_a = s._isam.calculateEstimateConstantBias(ba)
+        predicted = pim.predict(gtsam.NavState(self._current(ga), velocity_a), bias_a)
+        if not self._exists(gb):
+            self._create(key_b, gb, predicted.pose())
+        if not self._has_imu(gb):
+            self.initial_imu[vb] = np.asarray(predicted.velocity(), dtype=float)
+            self.initial_imu[bb] = bias_a
+            self.new_imu_keys[gb] = key_b
+        record.gtsam_factor = gtsam.CombinedImuFactor(ga, va, gb, vb, ba, bb, pim)
+        self._touch(key_a)
+
+    def _describe_imu(self, spec: ImuFactor, record: FactorRecord, params: ImuParams | None = None) -> None:
+        key_a, ga = self._key(spec.from_, "from")
+        params = params or self.s._imu_params[key_a.robot]
+        codec = self.s.codec
+        if record.role == "velocity_prior":
+            sigma = spec.from_velocity_sigma or params.velocity_prior_sigma
+            record.gtsam_factor = gtsam.PriorFactorPoint3(
+                codec.velocity(key_a), np.asarray(spec.from_velocity or [0.0, 0.0, 0.0], dtype=float),
+                gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+        elif record.role == "bias_prior":
+            record.gtsam_factor = gtsam.PriorFactorConstantBias(codec.bias(key_a), imu.initial_bias(params),
+                                                                imu.bias_prior_noise(params))
+        else:
+            key_b, gb = self._key(spec.to, "to")
+            pim = self._preintegration(spec, params, ga, gb, "factor")
+            record.gtsam_factor = gtsam.CombinedImuFactor(ga, codec.velocity(key_a), gb, codec.velocity(key_b),
+                                                          codec.bias(key_a), codec.bias(key_b), pim)
 
     def _require(self, gkey: int, key: PoseKey, field: str, what: str) -> None:
         if not self._exists(gkey):
@@ -948,6 +1154,8 @@ class _BatchPlan:
         values = gtsam.Values()
         for gkey, pose in self.initial.items():
             values.insert(gkey, pose)
+        for gkey, value in self.initial_imu.items():
+            values.insert(gkey, value)
         return _Update(factors, values, entering)
 
     def results(self) -> list[FactorResult]:

@@ -147,11 +147,16 @@ class SessionHost:
         if known_version is not None and known_version == self.session.version:
             return {"version": known_version, "unchanged": True}
         arrays = self.session.trajectory_arrays()
+        imu_arrays = self.session.imu_arrays()
         if robot is not None:
             if robot not in arrays:
                 self.session.latest_pose(robot)  # raises NotFoundError naming the robot
             arrays = {robot: arrays[robot]}
-        return {"version": self.session.version, "robots": arrays}
+            imu_arrays = {robot: imu_arrays[robot]} if robot in imu_arrays else {}
+        payload = {"version": self.session.version, "robots": arrays}
+        if imu_arrays:  # per robot with IMU states: (velocities (N,3), biases (N,6)), NaN where absent
+            payload["imu"] = imu_arrays
+        return payload
 
     def pose(self, key: str) -> dict:
         pose_key = PoseKey.parse(key, "key")

@@ -35,7 +35,9 @@ async def get_trajectory(
     """The current estimate (``T_world_body`` per pose), per robot in index order.
 
     - `json`: `{session, version, robots: {robot: {indices, t, q_wxyz, stamps}}}`, columnar (row n of
-      each array is pose n; `stamps[n]` is null when the pose has no stamp).
+      each array is pose n; `stamps[n]` is null when the pose has no stamp). Robots with IMU factors also
+      carry `velocity` (N, 3, m/s, map frame) and `bias` (N, 6, `[ax, ay, az, gx, gy, gz]`), rows null for
+      keyframes without IMU states.
     - `tum`: `stamp tx ty tz qx qy qz qw` lines (quaternion xyzw, as TUM requires). A pose sent without a
       stamp gets its **index** as its stamp. One trajectory per file: give `robot` when there are several.
     - `kitti`: 12 numbers a line, row-major 3x4 `[R|t]`; same robot rule as `tum`.
@@ -72,7 +74,8 @@ async def get_trajectory(
 def _render(session: str, data: dict, robot: str | None, fmt: Format) -> bytes:
     if fmt == "json":
         view = data if robot is None else {"version": data["version"],
-                                           "robots": {robot: data["robots"][robot]}}
+                                           "robots": {robot: data["robots"][robot]},
+                                           "imu": {k: v for k, v in data.get("imu", {}).items() if k == robot}}
         return dumps(render.trajectory_json(session, view))
     chosen = render.single_robot(data, robot)
     arrays = None if chosen is None else chosen[1]

@@ -307,107 +307,15 @@ def read_kitti(source: PathOrStream) -> Trajectory:
 # Writing
 # -----------------------------------------------------------------------------------------------------------
 
-_FAST_FORMAT_LIMIT = 1e15  # beyond this magnitude the fixed-point formatter defers to Python's printf
-
-
-def _build_quad_table() -> tuple[np.ndarray, dict[str, int]]:
-    """Every 4-byte piece a formatted number is made of, as one uint32 each, and where each kind starts.
-
-    A piece is 4 latin-1 characters, NUL where nothing prints; encoded to bytes and viewed as uint32, so that
-    viewing the looked-up pieces back as bytes gives the text whatever the endianness.
-    """
-    blank_padded = [f"{v:4d}".replace(" ", "\0") for v in range(1, 10_000)]
-    kinds = {
-        "full": [f"{v:04d}" for v in range(10_000)],  # an integer group after a non-zero one, or decimals
-        "leading": ["\0" * 4] + blank_padded,  # an integer group with only zero groups before it
-        "units": ["\0\0\0" + "0"] + blank_padded,  # the units group of an integer part below 10^4
-        # The last group of decimals, holding r = 1..4 digits.
-        **{f"tail{r}": [f"{v:0{r}d}".ljust(4, "\0") for v in range(10**r)] for r in range(1, 5)},
-        "start": ["\0\0\0\0", "-\0\0\0"],  # first value of the text: [sign]
-        "newline": ["\n\0\0\0", "\n-\0\0"],  # first value of a row: separator and [sign]
-        "space": [" \0\0\0", " -\0\0"],  # other values
-        "dot": [".\0\0\0"],
-    }
-    offsets, pieces = {}, []
-    for kind, strings in kinds.items():
-        offsets[kind] = len(pieces)
-        pieces.extend(strings)
-    return np.frombuffer("".join(pieces).encode("latin-1"), dtype=np.uint32), offsets
-
-
-_QUADS, _QUAD_OFFSETS = _build_quad_table()
-
-
-def _digit_groups(values: np.ndarray, n_groups: int) -> np.ndarray:
-    """Base-10^4 digit groups (n_groups, K), most significant first, of non-negative integers (K,)."""
-    groups = np.empty((n_groups, values.shape[0]), dtype=np.int64)
-    rest, higher = values.copy(), np.empty_like(values)
-    for g in range(n_groups - 1, -1, -1):
-        np.floor_divide(rest, 10_000, out=higher)
-        np.multiply(higher, -10_000, out=groups[g])
-        groups[g] += rest
-        rest, higher = higher, rest
-    return groups
-
-
 def _format_rows(values: np.ndarray, decimals: Sequence[int]) -> str:
     """Format an (N, M) float array as space-separated fixed-point rows, column j with ``decimals[j]`` digits.
 
-    Equivalent to ``"%.{d}f"`` per value, except that a value rounding to zero prints without a minus sign and
-    the last digit may differ in exact ties. Vectorised, as Python's float formatting costs about 0.2 us per
-    number: every value is spelled by the same number of 4-byte pieces from :data:`_QUADS` (separator and
-    sign, integer digit groups, dot, decimal groups), looked up in one go; the NUL padding is then dropped.
-    """
-    n, m = values.shape
-    if n == 0:
-        return ""
-    if not np.all(np.abs(values) < _FAST_FORMAT_LIMIT):
-        row = " ".join(f"%.{d}f" for d in decimals) + "\n"
-        return "".join(row % tuple(r) for r in values.tolist())
-    column_decimals = np.asarray(decimals, dtype=np.int64)
-    magnitude = np.abs(values)
-    int_part = np.floor(magnitude)
-    scale = 10.0**column_decimals
-    frac = np.rint((magnitude - int_part) * scale)  # exact integers below 2**53
-    carry = frac >= scale
-    int_part += carry
-    frac[carry] = 0.0
-    negative = (values < 0) & ((int_part > 0) | (frac > 0))
-    int_part = int_part.astype(np.int64)
-
-    n_int = -(-len(str(int(int_part.max()))) // 4)
-    n_frac = -(-int(column_decimals.max()) // 4)
-    tail_digits = column_decimals - 4 * (n_frac - 1)  # decimals in the last group, per column
-    if np.any(tail_digits < 1):
-        raise ValueError(f"decimals {list(decimals)} must all need the same number of 4-digit groups")
-    pieces = np.zeros((2 + n_int + n_frac, n, m), dtype=np.int64)  # indices into _QUADS, one plane per piece
-
-    offsets = _QUAD_OFFSETS
-    pieces[0] = offsets["space"]
-    pieces[0, :, 0] = offsets["newline"]
-    pieces[0, 0, 0] = offsets["start"]
-    pieces[0] += negative
-
-    # Integer digits: groups before the first non-zero one are blank, but a zero integer part prints "0".
-    int_groups = pieces[1 : 1 + n_int]
-    int_groups[:] = _digit_groups(int_part.ravel(), n_int).reshape(n_int, n, m)
-    first_or_before = int_part < 10 ** (4 * np.arange(n_int, 0, -1, dtype=np.int64))[:, None, None]
-    int_groups += np.where(first_or_before, offsets["leading"], offsets["full"])
-    int_groups[-1] += np.where(first_or_before[-1], offsets["units"] - offsets["leading"], 0)
-
-    pieces[1 + n_int] = offsets["dot"]
-
-    # Decimals: full groups, then a last group holding the column's remaining 1..4 digits.
-    tail_scale = 10.0**tail_digits
-    head = np.floor(frac / tail_scale)
-    tail = (frac - head * tail_scale).astype(np.int64)
-    if n_frac > 1:
-        full = _digit_groups(head.astype(np.int64).ravel(), n_frac - 1).reshape(n_frac - 1, n, m)
-        pieces[2 + n_int : 1 + n_int + n_frac] = full + offsets["full"]
-    pieces[-1] = tail + np.array([offsets[f"tail{r}"] for r in tail_digits])
-
-    text = np.take(_QUADS, pieces.reshape(pieces.shape[0], -1)).T.tobytes()
-    return text.translate(None, b"\0").decode("ascii") + "\n"
+    Plain printf (about 15 ms for 10,000 TUM rows here). Values that print as zero are set to exactly 0.0
+    first, so files never read "-0.000..."; every other value is printed as given."""
+    half_ulp = 0.5 * 10.0 ** -np.asarray(decimals, dtype=float)
+    cleaned = np.where(np.abs(values) < half_ulp, 0.0, values)
+    row = " ".join(f"%.{d}f" for d in decimals) + "\n"
+    return "".join(row % tuple(r) for r in cleaned.tolist())
 
 
 def format_tum(traj: Trajectory) -> str:

@@ -250,11 +250,11 @@ def _rejections():
                      ADAPTER.validate_python({"type": "position", "key": "a/9", "position": [0, 0, 0],
                                               "sigmas": [1, 1, 1]})],
             UnknownKeyError, "factors[1].key"),
-        "imu factor": (
+        "imu factor without keyframe stamps": (
             lambda: [between("a/5", "a/6", STEP),
-                     ADAPTER.validate_python({"type": "imu", "from": "a/5", "to": "a/6",
+                     ADAPTER.validate_python({"type": "imu", "from": "a/5", "to": "a/6", "params": {},
                                               "samples": [[0, 0, 0, 9.81, 0, 0, 0], [0.01, 0, 0, 9.81, 0, 0, 0]]})],
-            InputError, "factors[1].type"),
+            InputError, "factors[1].from_stamp"),
     }
 
 
