@@ -66,6 +66,9 @@ class SessionConfig(BaseModel):
         "the next checkpoint (refine or periodic re-seed).")
     relinearize_threshold: float = Field(default=0.1, gt=0)
     relinearize_skip: int = Field(default=10, ge=1)
+    settle_min_created: int = Field(
+        default=2, ge=1, description="Batches creating at least this many poses get extra relinearising updates.")
+    settle_updates: int = Field(default=3, ge=0, description="How many extra updates such a batch gets.")
     refine_max_iterations: int = Field(default=100, ge=1)
     refine_relative_tolerance: float = Field(default=1e-7, gt=0)
 
@@ -152,6 +155,7 @@ class _Update:
     values: gtsam.Values
     added: list[FactorRecord]  # records whose factors are ``factors``, in order
     removed: list[FactorRecord] = field(default_factory=list)
+    relinearize: bool = False  # force relinearisation of every variable past the threshold
 
 
 @dataclass
@@ -288,6 +292,7 @@ class Session:
         update = plan.build(batch, decisions)
         self._run_update(update, what=f"batch {batch}")
         self._commit(plan, update, batch, decisions)
+        self._settle(len(plan.created))
         latest = self._refresh_latest(plan.touched_robots)
         self._after_update()
         return BatchResult(batch, plan.results(), latest, plan.created, time.perf_counter() - start)
@@ -687,6 +692,18 @@ class Session:
                         constrained.insert2(key, 1)
         return constrained
 
+    def _settle(self, created: int) -> None:
+        """A batch that creates several poses brings them in at predicted (dead-reckoned) values, and one iSAM2
+        update is one Gauss-Newton step: relinearise with a few extra journaled updates, as GTSAM's own IMU
+        examples do, so the live estimate converges without waiting for a refinement. Measured on KITTI with
+        50 IMU keyframes per POST: the unsettled live estimate was 53.7 m off at the used GPS fixes."""
+        if created < self.config.settle_min_created:
+            return
+        for _ in range(self.config.settle_updates):
+            update = _Update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], relinearize=True)
+            self._run_update(update, what="settling")
+            self._journal.append(update)
+
     def _escalate_after_failure(self) -> None:
         """Count Cholesky failures; a second one within ``qr_window`` updates of the first keeps the session on
         QR until its next checkpoint. Measured on w10000 lifted to Pose3: incremental Cholesky fails at pose
@@ -738,7 +755,10 @@ class Session:
 
     def _isam_update(self, update: _Update, constrained: gtsam.KeyGroupMap | None = None) -> None:
         remove = [r.slot for r in update.removed]
-        result = self._isam.update(update.factors, update.values, remove, constrained)
+        if update.relinearize:
+            result = self._isam.update(update.factors, update.values, remove, constrained, None, None, True)
+        else:
+            result = self._isam.update(update.factors, update.values, remove, constrained)
         for record, slot in zip(update.added, result.getNewFactorsIndices(), strict=True):
             record.slot = slot
         for record in update.removed:

@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
+from backend.catalogue import shared_datasets_root
+
 
 @pytest.fixture(scope="session")
 def shared_datasets() -> Path:
-    """The shared datasets folder (``/work/shared/datasets`` next to the repository, or
-    ``$POSEGRAPHD_SHARED_DATASETS``); skips the test when it is absent."""
-    override = os.environ.get("POSEGRAPHD_SHARED_DATASETS")
-    folder = Path(override) if override else Path(__file__).resolve().parents[2] / "shared" / "datasets"
+    """The shared datasets folder, found as the catalogue finds it (``$POSEGRAPHD_DATASETS``, else
+    ``../shared/datasets`` beside the project); skips the test when it is absent."""
+    folder = shared_datasets_root()
     if not folder.is_dir():
-        pytest.skip(
-            f"shared datasets folder {folder} not found (set POSEGRAPHD_SHARED_DATASETS to its location)"
-        )
+        pytest.skip(f"shared datasets folder {folder} not found (set POSEGRAPHD_DATASETS to its location)")
     return folder
