@@ -86,11 +86,11 @@ def resample(samples: np.ndarray, t0: float, t1: float, p: ImuParams,
     outside = (t < t0 - gap - STAMP_TOLERANCE) | (t > t1 + gap + STAMP_TOLERANCE)
     if np.any(outside):
         bad = int(np.argmax(outside))
-        raise InputError(f"samples[{bad}] at t={float(t[bad])!r} lies outside the interval [{t0!r}, {t1!r}] by more than "
-                         f"max_sample_gap_s={gap:g}", field=f"{field}[{bad}]")
+        raise InputError(f"samples[{bad}] at t={float(t[bad])!r} lies outside the interval [{t0!r}, {t1!r}] "
+                         f"by more than max_sample_gap_s={gap:g}", field=f"{field}[{bad}]")
     if t[0] > t0 + gap + STAMP_TOLERANCE or t[-1] < t1 - gap - STAMP_TOLERANCE:
-        raise InputError(f"samples cover [{float(t[0])!r}, {float(t[-1])!r}], which leaves more than max_sample_gap_s={gap:g} of "
-                         f"the interval [{t0!r}, {t1!r}] without data", field=field)
+        raise InputError(f"samples cover [{float(t[0])!r}, {float(t[-1])!r}], which leaves more than "
+                         f"max_sample_gap_s={gap:g} of the interval [{t0!r}, {t1!r}] without data", field=field)
     if len(t) > 1:
         gaps = np.diff(t)
         if np.any(gaps > gap + STAMP_TOLERANCE):

@@ -145,10 +145,6 @@ def session_values(session, graph: PoseGraph, robot: str) -> gtsam.Values:
     return values
 
 
-def positions(values: gtsam.Values, keys: list[int]) -> np.ndarray:
-    return np.array([values.atPose3(k).translation() for k in keys])
-
-
 @dataclass
 class ReplayReport:
     """What ``posegraphd replay`` writes as its JSON summary. Errors are the dataset graph's own (Gaussian)."""

@@ -236,7 +236,6 @@ class Session:
         self._by_id: dict[str, FactorRecord] = {}
         self._robots: dict[str, _RobotState] = {}
         self._known: set[int] = set()
-        self._anchored: set[int] = set()  # pose keys that carry a prior
         self._stamps: dict[int, float] = {}
         self._imu_params: dict[str, ImuParams] = {}  # per robot, from its first imu factor
         self._imu_keys: set[int] = set()  # pose keys that have velocity and bias states
@@ -395,15 +394,13 @@ class Session:
 
     def trajectory(self, robot: str) -> tuple[list[int], np.ndarray, list[float | None]]:
         """``(indices, T_world_body (N,4,4), stamps)`` of ``robot`` in index order, from the cached estimate."""
-        state = self._robot(robot)
-        values = self.estimate()
-        indices = state.indices
-        keys = [self.codec.pose(PoseKey(robot, i)) for i in indices]
-        matrices = np.empty((len(keys), 4, 4))
-        for n, k in enumerate(keys):
-            matrices[n] = values.atPose3(k).matrix()
-        stamps = [self._stamps.get(k) for k in keys]
-        return indices, matrices, stamps
+        self._robot(robot)
+        indices, rows, stamps = self.trajectory_arrays()[robot]
+        matrices = np.zeros((len(indices), 4, 4))
+        matrices[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        matrices[:, :3, 3] = rows[:, 9:12]
+        matrices[:, 3, 3] = 1.0
+        return indices.tolist(), matrices, [None if np.isnan(t) else float(t) for t in stamps]
 
     def marginal_covariance(self, key: PoseKey) -> np.ndarray:
         """6x6 marginal covariance of a pose, GTSAM order [rx, ry, rz, tx, ty, tz], body frame."""
@@ -588,8 +585,6 @@ class Session:
             robot_state.latest_index = max(indices)
             robot_state.latest_key = session.codec.pose(PoseKey(robot, robot_state.latest_index))
             session._known.update(session.codec.pose(PoseKey(robot, i)) for i in indices)
-        session._anchored = {session.codec.pose(PoseKey.parse(r.spec.key)) for r in session._records
-                             if isinstance(r.spec, PriorFactor)}
         session._decisions = [DecisionEvent(*row) for row in state["decisions"]]
         session._batches = state["batches"]
         seed = [session._records[i] for i in state["seed_records"]]
@@ -787,7 +782,6 @@ class Session:
                 self._log_decision(record)
         for gkey in plan.new_keys:
             self._known.add(gkey)
-        self._anchored.update(plan.new_anchors)
         self._stamps.update(plan.new_stamps)
         self._imu_params.update(plan.new_imu_params)
         self._imu_keys.update(plan.new_imu_keys)
@@ -914,7 +908,6 @@ class _BatchPlan:
         self.new_keys: dict[int, PoseKey] = {}
         self.initial: dict[int, gtsam.Pose3] = {}
         self.created: list[PoseKey] = []
-        self.new_anchors: set[int] = set()
         self.new_stamps: dict[int, float] = {}
         self.candidates: list[Candidate] = []
         self.touched_robots: dict[str, None] = {}
@@ -1005,7 +998,6 @@ class _BatchPlan:
             key, gkey = self._key(spec.key, f"{where}.key")
             if not self._exists(gkey):
                 self._create(key, gkey, spec.T_world_body)
-            self.new_anchors.add(gkey)
             record.gtsam_factor = gtsam.PriorFactorPose3(gkey, spec.T_world_body, spec.noise_model)
             self._touch(key)
         elif isinstance(spec, PositionFactor):
