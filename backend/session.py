@@ -636,8 +636,8 @@ class Session:
                                f"for {len(plan.candidates)} candidates")
         return decisions
 
-    def _run_update(self, update: _Update, what: str) -> None:
-        """Run one iSAM2 update. If GTSAM throws (an indeterminate system: incremental relinearisation can leave
+    def _run_update(self, update: _Update, what: str) -> int:
+        """Run one iSAM2 update; returns how many variables it relinearised. If GTSAM throws (an indeterminate system: incremental relinearisation can leave
         Pose3 factors linearised far from their fit, where the Logmap Jacobian degenerates), solve the session's
         own factor list plus the update's factors with Levenberg-Marquardt (its damping keeps the system
         positive definite) from the failed smoother's linearisation point, and re-seed a fresh smoother there
@@ -646,8 +646,7 @@ class Session:
         If nothing solves, re-seed without the update's factors and raise: the session keeps every earlier
         factor and is never left broken."""
         try:
-            self._isam_update(update)
-            return
+            return self._isam_update(update).getVariablesRelinearized()
         except RuntimeError as exc:
             failure = exc
         log.warning("session %s: GTSAM failed on %s (%s); re-seeding", self.name, what,
@@ -664,7 +663,7 @@ class Session:
             self._reseed(before + list(update.added), theta, solve=True)
             for record in update.removed:
                 record.slot = None
-            return
+            return 0
         except RuntimeError as exc:
             failure = exc
         for key in update.values.keys():
@@ -696,8 +695,10 @@ class Session:
             return
         for _ in range(self.config.settle_updates):
             update = _Update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], relinearize=True)
-            self._run_update(update, what="settling")
+            relinearized = self._run_update(update, what="settling")
             self._journal.append(update)
+            if relinearized == 0:  # converged: every delta is below the relinearisation threshold
+                break
 
     def _escalate_after_failure(self) -> None:
         """Count Cholesky failures; a second one within ``qr_window`` updates of the first keeps the session on
@@ -748,7 +749,7 @@ class Session:
             return
         raise failure
 
-    def _isam_update(self, update: _Update, constrained: gtsam.KeyGroupMap | None = None) -> None:
+    def _isam_update(self, update: _Update, constrained: gtsam.KeyGroupMap | None = None) -> gtsam.ISAM2Result:
         remove = [r.slot for r in update.removed]
         if update.relinearize:
             result = self._isam.update(update.factors, update.values, remove, constrained, None, None, True)
@@ -758,6 +759,7 @@ class Session:
             record.slot = slot
         for record in update.removed:
             record.slot = None
+        return result
 
     def _rebuild(self) -> None:
         """A fresh iSAM2 from the checkpoint and the journal: the state after the last successful update."""
