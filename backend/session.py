@@ -637,8 +637,10 @@ class Session:
         return decisions
 
     def _run_update(self, update: _Update, what: str) -> int:
-        """Run one iSAM2 update; returns how many variables it relinearised. If GTSAM throws (an indeterminate system: incremental relinearisation can leave
-        Pose3 factors linearised far from their fit, where the Logmap Jacobian degenerates), solve the session's
+        """Run one iSAM2 update; returns how many variables it relinearised.
+
+        If GTSAM throws (an indeterminate system: incremental relinearisation can leave Pose3 factors linearised
+        far from their fit, where the Logmap Jacobian degenerates), solve the session's
         own factor list plus the update's factors with Levenberg-Marquardt (its damping keeps the system
         positive definite) from the failed smoother's linearisation point, and re-seed a fresh smoother there
         (Cholesky first, QR if that fails too). Re-seeding at the unsolved point was measured to fail again
