@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import orjson
+
 from backend.errors import InputError, StorageError
 
 SESSION_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
@@ -67,7 +69,7 @@ class FactorLog:
 
     # --------------------------------------------------------------------------------------- appends
     def append_batch(self, factors: list[dict]) -> int:
-        return self._append("batch", json.dumps(factors, separators=(",", ":")).encode())
+        return self._append("batch", orjson.dumps(factors))  # ~10x faster than json on IMU sample arrays
 
     def append_retract(self, factor_id: str) -> int:
         return self._append("retract", factor_id.encode())
@@ -108,7 +110,7 @@ class FactorLog:
             "SELECT seq, kind, payload FROM log WHERE seq > ? AND kind != 'checkpoint' ORDER BY seq", (seq,))
         for seq_, kind, payload in cursor:
             if kind == "batch":
-                yield LogEntry(seq_, kind, json.loads(payload))
+                yield LogEntry(seq_, kind, orjson.loads(payload))
             else:
                 yield LogEntry(seq_, kind, payload.decode())
 
