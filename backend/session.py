@@ -16,7 +16,7 @@ import bisect
 import logging
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
 from typing import Literal
 
 import gtsam
@@ -80,7 +80,7 @@ class SessionConfig(BaseModel):
         return params
 
 
-@dataclass
+@dataclass(slots=True)
 class FactorRecord:
     """A factor the session holds (or held): its spec, what entered GTSAM, and its fate."""
 
@@ -106,7 +106,7 @@ class FactorRecord:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FactorResult:
     """Per-factor outcome of a batch."""
 
@@ -118,7 +118,7 @@ class FactorResult:
     duplicate: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class DecisionEvent:
     """One entry of the loop-closure decision log."""
 
@@ -143,7 +143,7 @@ class BatchResult:
     update_s: float
 
 
-@dataclass
+@dataclass(slots=True)
 class _Update:
     """One journaled ``ISAM2.update`` call, replayable onto any iSAM2 holding the same records.
 
@@ -209,7 +209,7 @@ class RefineResult:
     replayed_updates: int
 
 
-@dataclass
+@dataclass(slots=True)
 class _RobotState:
     latest_index: int = -1
     latest_key: int = 0
@@ -546,7 +546,7 @@ class Session:
                                 else np.zeros((0, 3))),
             "seed_bias_keys": np.array(bias_keys, dtype=np.uint64),
             "seed_biases": np.array([values.atConstantBias(k).vector() for k in bias_keys]).reshape(-1, 6),
-            "decisions": [tuple(vars(d).values()) for d in self._decisions],
+            "decisions": [astuple(d) for d in self._decisions],
             "stamps": dict(self._stamps),
             "robot_indices": {name: state.indices[:] for name, state in self._robots.items()},
         }

@@ -4,9 +4,9 @@
     python benchmarks/ingest.py --dataset intel --dataset garage      # several, prints a table
 
 One update per pose, in pose order (``backend.replay.graph_stream``). Raw and session run in lockstep: every
-pose goes first to a minimal loop over ``gtsam.ISAM2`` (GTSAM default parameters, the identical Pose3 factors
-the session builds, robust kernels included), then to the session, each timed on its own, so machine noise hits
-both alike. Raw uses GTSAM's default Cholesky; if that throws (manhattan), raw is re-run alone with QR and the
+pose goes to a minimal loop over ``gtsam.ISAM2`` (GTSAM default parameters, Pose3 factors built the same way,
+robust kernels included) and to the session, each timed on its own and in alternating order, so machine noise
+and cache warmth hit both alike. Raw uses GTSAM's default Cholesky; if that throws (manhattan), raw is re-run alone with QR and the
 JSON says so. ``session_stream_s`` times ``Session.apply`` on validated specs (what the API hands it);
 ``parse_s`` is the pydantic validation of the wire-format dicts, reported beside it. Errors are the dataset
 graph's own Gaussian error; batch LM starts from the file's initial values (chained odometry where it has none).
@@ -96,25 +96,27 @@ def run(name: str, refine: bool = True) -> dict:
     raw_inputs = []
     raw_s = session_s = parse_s = 0.0
     update_ms = []
-    for batch in stream:
+    for n, batch in enumerate(stream):
         start = time.perf_counter()
         specs = parse_factors(batch.factors)
         parse_s += time.perf_counter() - start
-        start = time.perf_counter()
-        session.apply(specs)
-        elapsed = time.perf_counter() - start
-        session_s += elapsed
-        update_ms.append(elapsed * 1e3)
         factors, created = _raw_inputs(session, batch, specs)
-        created = [(n, None if o is None or n == o else o, T, fwd) for n, o, T, fwd in created]
+        created = [(k, None if o is None or k == o else o, T, fwd) for k, o, T, fwd in created]
         raw_inputs.append((factors, created))
-        if raw_failed_at is None:
+        # Alternate who goes first, so neither side profits from caches the other warmed.
+        for side in (("session", "raw") if n % 2 == 0 else ("raw", "session")):
             start = time.perf_counter()
-            try:
-                raw.step(factors, created)
-            except RuntimeError:
-                raw_failed_at = batch.index
-            raw_s += time.perf_counter() - start
+            if side == "session":
+                session.apply(specs)
+                elapsed = time.perf_counter() - start
+                session_s += elapsed
+                update_ms.append(elapsed * 1e3)
+            elif raw_failed_at is None:
+                try:
+                    raw.step(factors, created)
+                except RuntimeError:
+                    raw_failed_at = batch.index
+                raw_s += time.perf_counter() - start
     raw_factorization = "CHOLESKY"
     if raw_failed_at is not None:
         raw_factorization = f"QR (CHOLESKY threw at pose {raw_failed_at}; QR re-run alone, not in lockstep)"

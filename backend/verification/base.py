@@ -27,7 +27,7 @@ class Status(enum.StrEnum):
     RETRACTED = "retracted"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Candidate:
     """A loop closure as the verifier sees it: the spec plus its GTSAM keys and Gaussian noise model."""
 
