@@ -40,12 +40,12 @@ def run_http(name: str, row: dict) -> dict:
                 request_ms.append((time.perf_counter() - t0) * 1e3)
             http_stream_s = time.perf_counter() - start
             get_ms = []
-            for _ in range(GET_REPEATS):
-                t0 = time.perf_counter()
-                response = httpx.get(f"{server.url}/v1/sessions/{name}/trajectory", params={"format": "json"},
-                                     timeout=60)
-                response.raise_for_status()
-                get_ms.append((time.perf_counter() - t0) * 1e3)
+            with httpx.Client(base_url=server.url, timeout=60) as reader:  # one kept-alive connection, as clients do
+                for _ in range(GET_REPEATS):
+                    t0 = time.perf_counter()
+                    response = reader.get(f"/v1/sessions/{name}/trajectory", params={"format": "json"})
+                    response.raise_for_status()
+                    get_ms.append((time.perf_counter() - t0) * 1e3)
             server.stop()
         start = time.perf_counter()
         with running_server(data_dir, *flags) as server:
@@ -57,8 +57,9 @@ def run_http(name: str, row: dict) -> dict:
         "http_ratio_vs_session_with_parse": round(http_stream_s / (row["session_stream_s"] + row["parse_s"]), 4),
         "http_p50_ms": round(float(np.percentile(request_ms, 50)), 3),
         "http_p99_ms": round(float(np.percentile(request_ms, 99)), 3),
-        "get_trajectory_ms": round(statistics.median(get_ms[1:]), 2),
-        "get_trajectory_first_ms": round(get_ms[0], 2),
+        "get_trajectory_ms": round(statistics.median(get_ms[1:]), 2),  # the published estimate, cached
+        "get_trajectory_min_ms": round(min(get_ms[1:]), 2),
+        "get_trajectory_first_ms": round(get_ms[0], 2),  # includes the host building its arrays
         "restart_s": round(restart_s, 3),
         "restart_vs_session_stream": round(restart_s / row["session_stream_s"], 4),
     }
