@@ -36,13 +36,14 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from backend import catalogue
 from backend import imu as imu_core
 from backend.factors.specs import ImuParams
 from frontends.client import PosegraphClient
 from posegraphd.launcher import running_server
 
 ROBOT = "imu"
-EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "euroc_v101"
+EUROC = catalogue.shared_datasets_root() / "euroc_v101"  # POSEGRAPHD_DATASETS, else ../shared/datasets
 
 
 def _key(i: int) -> str:
