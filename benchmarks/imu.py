@@ -8,8 +8,9 @@
   position factor (variance 0.07 m²), the first keyframe anchored at its GPS fix with identity rotation (the
   example leaves rotation free: here σ = 10 rad, the wire needs an SPD covariance), zero first velocity with
   σ = 1000 m/s, bias prior σ = 0.1 m/s² / 5e-5 rad/s, the example's noise figures from the metadata file (bias
-  sigmas per sample scaled to random-walk densities as σ/dt, which scored better than σ/√dt). The first POST carries the first 2·10+1
-  keyframes, as the example's first update does. Scored at the fixes not used (held out) and at the used ones.
+  sigmas per sample scaled to random-walk densities as σ/dt, which scored better than σ/√dt).
+  The first POST carries the first 2·10+1 keyframes, as the example's first update does. Scored at the fixes not
+  used (held out) and at the used ones.
 - ``euroc``: V1_01 (200 Hz IMU, Vicon ground truth): keyframes at 5 Hz on ground-truth stamps, the first one
   anchored by a prior from the ground truth (σ 1 cm, 1°) and a velocity prior from ground-truth differences
   (σ 0.1 m/s), 1 Hz position fixes from the ground truth with 5 cm Gaussian noise (seeded), noise densities
@@ -259,7 +260,8 @@ def run(dataset: str, per_post: int, seed: int) -> dict:
     row.update({"stream_s": round(timing["stream_s"], 3),
                 "samples_per_s": round(setup["imu_samples"] / timing["stream_s"], 1), "through_http": True})
     row.update({f"{k}_isam2": v for k, v in score(setup, incremental).items() if v is not None})
-    row.update({"posts": timing["posts"], "keyframes_per_post": per_post, "post_p50_ms": round(timing["post_p50_ms"], 2),
+    row.update({"posts": timing["posts"], "keyframes_per_post": per_post,
+                "post_p50_ms": round(timing["post_p50_ms"], 2),
                 "post_max_ms": round(timing["post_max_ms"], 2), "factorization": timing["factorization"],
                 "refine_installed": timing["refine"].get("installed")})
     if dataset == "euroc":

@@ -7,7 +7,9 @@
 Precision and recall are over the closures' statuses at the end of the stream (labels from factor ids, see
 ``outliers.py``). Both runs (with outliers and the verifier; without outliers and the default verifier,
 ``stream_s_no_verifier``) time ``Session.apply`` on parsed specs and are refined once at the end (LM); ATE
-(SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution.
+(SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution
+(then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
+Multi-hypothesis edges (City10000) are benchmarked by ``multi_hypothesis.py``.
 """
 
 from __future__ import annotations
@@ -114,7 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--sweep", action="store_true")
+    parser.add_argument("--config", type=json.loads, default={},
+                        help='ConsistencyConfig overrides as JSON, e.g. \'{"covariance": "newest"}\'')
     args = parser.parse_args(argv)
+    config = ConsistencyConfig(**args.config)
     if args.sweep:
         jobs = [(d, p, x) for d in (args.dataset or SWEEP_DATASETS) for p in POLICIES for x in SWEEP_FRACTIONS]
         jobs += [(d, "random", 1000) for d in (args.dataset or SWEEP_DATASETS)]
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(args.dataset[0], args.policy, args.outliers)]
     rows = []
     for d, p, x in jobs:
-        rows.append(run(d, p, x, args.seed))
+        rows.append(run(d, p, x, args.seed, config))
         print(json.dumps(rows[-1]), flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
