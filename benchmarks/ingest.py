@@ -3,12 +3,12 @@
     python benchmarks/ingest.py --dataset sphere2500 --json out/sphere2500.json
     python benchmarks/ingest.py --dataset intel --dataset garage      # several, prints a table
 
-One update per pose, in pose order (``backend.replay.graph_stream``). Raw and session run in lockstep: every
-pose goes to a minimal loop over ``gtsam.ISAM2`` (GTSAM default parameters, Pose3 factors built the same way,
-robust kernels included) and to the session, each timed on its own and in alternating order, so machine noise
-and cache warmth hit both alike. Raw uses GTSAM's default Cholesky; if that throws (manhattan), raw
-is re-run alone with QR and the JSON says so. ``session_stream_s`` times ``Session.apply`` on validated specs (what the
-API hands it); ``parse_s`` is the pydantic validation of the wire-format dicts, reported beside it. Errors are the dataset
+One update per pose, in pose order (``backend.replay.graph_stream``). Raw and session run in lockstep: every pose
+goes to a minimal loop over ``gtsam.ISAM2`` (GTSAM default parameters, Pose3 factors built the same way, robust
+kernels included) and to the session, each timed on its own and in alternating order, so machine noise and cache
+warmth hit both alike. Raw uses GTSAM's default Cholesky; if that throws (manhattan), raw is re-run alone with QR
+and the JSON says so. ``session_stream_s`` times ``Session.apply`` on validated specs (what the API hands it);
+``parse_s`` is the pydantic validation of the wire-format dicts, reported beside it. Errors are the dataset
 graph's own Gaussian error; batch LM starts from the file's initial values (chained odometry where it has none).
 """
 
