@@ -336,6 +336,10 @@ class Session:
             self._estimate = self._isam.calculateEstimate()
         return self._estimate
 
+    def arrays_stale(self) -> bool:
+        """Whether :meth:`trajectory_arrays` would have to recompute."""
+        return bool(self._robots) and (self._arrays is None or self._arrays[0] != self.version)
+
     def trajectory_arrays(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per robot ``(indices, T_world_body rows (N,12: R row-major, t), stamps (NaN if none))``.
 

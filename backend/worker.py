@@ -214,6 +214,8 @@ class SessionHost:
 
 
 HANDLERS = ("apply", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
+#: Seconds without a request after which the host prepares the trajectory arrays (10k poses: ~60 ms of work).
+PREPARE_AFTER_S = 0.02
 #: Requests that leave the session as it is: served even in the middle of a refinement.
 READS = frozenset({"trajectory", "pose", "decisions", "info", "export_graph"})
 
@@ -268,6 +270,10 @@ class _HostLoop:
 
     def _next_request(self) -> dict | None:
         """The next request, or None after an idle refinement ran instead."""
+        session = self.host.session
+        if session.arrays_stale() and not self.conn.poll(PREPARE_AFTER_S):
+            # Quiet for a moment (a stream sends back to back): build the trajectory the next reader will want.
+            session.trajectory_arrays()
         idle_s = self.host.host.idle_refine_s
         timeout = None
         if self.host.wants_refine():
