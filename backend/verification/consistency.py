@@ -2,22 +2,25 @@
 
 Online, per candidate, deterministic (decisions depend only on the stream and the estimate, in index order):
 
-1. ``decide``: a candidate in a batch usually touches the pose that batch creates, which iSAM2 does not hold
-   yet; every candidate is therefore ``pending`` until the review right after the batch's update.
-2. ``review`` (gate): the innovation ``e = Log(z⁻¹ · T̂_a⁻¹ T̂_b)`` (GTSAM's ``BetweenFactor`` error at the
-   current estimate) is tested with ``d² = eᵀ S⁻¹ e`` against the χ²(6) quantile ``gate_probability``, where
-   ``S = J P Jᵀ + R``: ``R`` the measurement covariance and ``P`` the covariance of the two poses propagated
-   through the right-perturbation Jacobians of the between (:func:`between_jacobians`). ``P`` comes from
-   iSAM2 marginals, not the joint marginal: measured on sphere2500 (2,500 poses) ``jointMarginalCovariance``
-   costs 90-500 ms per call and is never cached, whereas ``marginalCovariance`` of the newest pose (the
-   Bayes-tree root) costs 0.1 ms. ``covariance="newest"`` (default) uses the later pose's marginal as the
-   relative uncertainty (exact when the earlier pose is the anchor, permissive when both poses drift
-   together); ``"joint"`` uses the exact joint marginal (for tests and small graphs).
-3. Pairwise consistency (PCM) of candidates that pass the gate in the same review: two candidates whose
-   cycle (``z_i``, the estimate between their later poses, ``z_j⁻¹``, the estimate between their earlier
-   poses) does not close within the same χ² test cannot both be right; the largest mutually consistent set
-   (maximum clique) is judged, the rest stay pending for the next review (competing hypotheses).
-4. Accepted closures enter behind a robust kernel (the client's, else Cauchy k=5).
+1. ``decide`` judges every candidate before its batch reaches iSAM2: a pose the batch creates is taken at its
+   initial value (the previous estimate composed with the batch's odometry, ``predicted_pose``), so a closure
+   accepted here rides in the batch's own update (no second iSAM2 update per batch).
+2. Gate: the innovation ``e = Log(z⁻¹ · T̂_a⁻¹ T̂_b)`` (GTSAM's ``BetweenFactor`` error) is tested with
+   ``d² = eᵀ S⁻¹ e`` against the χ²(6) quantile ``gate_probability``, ``S = J Σ_rel Jᵀ + R`` with ``R`` the
+   measurement covariance and ``Σ_rel`` the covariance of ``T_a⁻¹T_b``. ``covariance="path"`` (default) bounds
+   ``Σ_rel`` from above by the lightest path of odometry and accepted closures between the two poses
+   (:mod:`backend.verification.geometry`; measured on intel: 1.03-1.8x the exact joint marginal in its tightest
+   direction, 2-30x in its loosest, 0.09 ms a query, against 3.5 ms for iSAM2's ``jointMarginalCovariance``
+   there and 90-500 ms on sphere2500). ``"newest"`` uses the later pose's marginal (4,800x too loose at intel
+   pose 1077), ``"joint"`` the exact joint marginal (tests, small graphs).
+3. A candidate passing a *strong* gate (prediction variance at most ``weak_gate_ratio`` times the
+   measurement's in every direction) is accepted, after a pairwise-consistency check against the other strong
+   candidates of its batch (competing hypotheses of one edge cannot both be right: the largest mutually
+   consistent set wins, the rest wait). A candidate passing a *weak* gate (its poses are linked only by a long,
+   uncertain path) waits for support: it is accepted when a mutually consistent set (PCM maximum clique) of at
+   least ``min_support`` candidates holds it, and rejected after ``max_pending_reviews``; pending candidates are
+   re-gated every ``regate_every`` reviews if a closure came or went (accepted closures tighten the paths).
+4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
 5. Fit check: after each update, closures accepted within ``recent_batches`` (and every accepted closure
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
    χ²(6) quantile ``retract_probability`` no longer fits and is ``retracted``. A retracted closure is
@@ -39,6 +42,7 @@ from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
+from backend.verification.geometry import PathCovariance
 from backend.verification.robust import make_kernel
 
 
@@ -48,7 +52,9 @@ class ConsistencyConfig(BaseModel):
     gate_probability: float = Field(default=0.9999, gt=0, lt=1, description="χ² gate of a new candidate.")
     retract_probability: float = Field(default=0.999999, gt=0, lt=1,
                                        description="Whitened residual of an accepted closure that retracts it.")
-    covariance: Literal["newest", "joint"] = Field(default="newest")
+    covariance: Literal["path", "newest", "joint"] = Field(default="path")
+    refine_weak: bool = Field(default=False, description="Re-gate a weakly gated pending candidate with iSAM2's "
+                              "exact joint marginal (3.5 ms a call on intel, 90-500 ms on sphere2500).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
@@ -58,6 +64,8 @@ class ConsistencyConfig(BaseModel):
     min_support: int = Field(default=3, ge=1, description="A weak-gated candidate needs a mutually consistent set "
                              "of at least this many candidates (itself included).")
     max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
+    regate_every: int = Field(default=5, ge=1, description="Re-gate a pending candidate at most this often "
+                              "(reviews), and only if a closure came or went since its last gate.")
     default_kernel: str = Field(default="cauchy")
 
 
@@ -79,16 +87,24 @@ class _Entry:
     status: Status
     batch: int  # review count when it last changed status
     reviews: int = 0
+    edge: int | None = None  # in the path graph, once accepted
+    reason: str = ""  # of the last status change
+    gated: tuple[int, float, float] | None = None  # (path-graph version, d², ratio) of the last gate
+    kernel: RobustKernel | None = None
 
 
 class MarginalView(SessionView, Protocol):
-    """What this verifier needs beyond :class:`SessionView`: one pose's marginal (cheap for the newest)."""
+    """What this verifier needs beyond :class:`SessionView`."""
 
     def pose_marginal_covariance(self, gtsam_key: int) -> np.ndarray: ...
 
+    def predicted_pose(self, gtsam_key: int) -> gtsam.Pose3 | None: ...
+
+    def relative_factors(self, start: int = 0) -> tuple[int, list[gtsam.BetweenFactorPose3]]: ...
+
 
 class ConsistencyVerifier(Verifier):
-    """χ² gate with marginal covariance + pairwise consistency + robust kernel + fit check with retraction."""
+    """χ² gate on a path bound of the relative covariance + pairwise consistency + robust kernel + retraction."""
 
     name = "consistency"
 
@@ -99,90 +115,181 @@ class ConsistencyVerifier(Verifier):
         self._entries: dict[int, _Entry] = {}
         self._pending: list[int] = []
         self._reviews = 0
-        self._marginals: tuple[int, dict[int, np.ndarray]] = (-1, {})
+        self._marginals: dict[int, np.ndarray] = {}
+        self._poses: dict[int, gtsam.Pose3] = {}
         self._pairs: dict[tuple[int, int], bool] = {}
+        self._paths = PathCovariance()
+        self._cursor = 0
+        self._accepted: list[int] = []  # candidate indices in order of acceptance
+        self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
+        self._clique_memo: tuple[tuple[int, ...], set[int]] = ((), set())
+        self._view: MarginalView | None = None
 
     # ------------------------------------------------------------------------------------- interface
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
-        out = []
+        self._begin(view)
+        out: list[Decision] = []
+        strong: list[tuple[int, float, float]] = []
         for c in candidates:
             cov = _covariance(c.noise_model)
-            self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
-            self._pending.append(c.index)
-            out.append(Decision(c, Status.PENDING, f"{_who(c)}: pending until the update that brings its poses "
-                                "into the estimate, then χ²-gated"))
+            entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
+            entry.reviews = 1
+            _, S, d2 = self.innovation(c, view)
+            ratio = self._ratio(entry, S)
+            entry.gated = (self._paths.version, d2, ratio)
+            if d2 > self.gate:
+                self._set(entry, Status.REJECTED, self._reject_reason(c, d2))
+            elif ratio <= self.config.weak_gate_ratio:
+                strong.append((c.index, d2, ratio))
+            else:
+                self._pending.append(c.index)
+                self._set(entry, Status.PENDING, f"{_who(c)}: d²={d2:.1f} ≤ {self.gate:.1f} but a weak gate "
+                          f"(prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
+                          f"waiting for a consistent set of {self.config.min_support}")
+        if strong:
+            clique = set(self._max_clique([i for i, _, _ in strong])) if len(strong) > 1 else {strong[0][0]}
+            for index, d2, ratio in strong:
+                entry = self._entries[index]
+                why = (f"d²={d2:.1f} ≤ χ²(6, {self.config.gate_probability})={self.gate:.1f}, "
+                       f"prediction/measurement variance {ratio:.1f}")
+                if index in clique:
+                    self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
+                                               if len(strong) > 1 else ""))
+                else:
+                    self._pending.append(index)
+                    self._set(entry, Status.PENDING, f"{_who(entry.candidate)}: {why} but inconsistent with a "
+                              f"larger consistent set of {len(clique)} in its batch")
+        for c in candidates:
+            entry = self._entries[c.index]
+            out.append(Decision(c, entry.status, entry.reason, entry.kernel))
         return out
 
     def review(self, view: SessionView) -> list[Decision]:
         self._reviews += 1
-        self._marginals = (self._reviews, {})
+        self._begin(view)
         changes: list[Decision] = []
         full = self._reviews % self.config.full_check_every == 0
-        if self._pending:
-            changes += self._judge_pending(view)
-        changes += self._fit_check(view, full)
         if full:
-            changes += self._readmit(view)
+            self._paths.refresh(self._pose)
+        if self._pending:
+            changes += self._judge_pending()
+        changes += self._fit_check(full)
+        if full:
+            changes += self._readmit()
         return changes
 
+    # ------------------------------------------------------------------------------------- estimate
+    def _begin(self, view: SessionView) -> None:
+        self._view = view  # type: ignore[assignment]
+        self._poses = {}
+        self._marginals = {}
+        start, factors = view.relative_factors(self._cursor)  # type: ignore[attr-defined]
+        self._cursor = start
+        for f in factors:
+            u, v = f.keys()[0], f.keys()[1]
+            if not self._paths.has_edge(u, v):
+                self._paths.add(u, v, _covariance(f.noiseModel()), self._pose(v))
+
+    def _pose(self, key: int) -> gtsam.Pose3:
+        pose = self._poses.get(key)
+        if pose is None:
+            view = self._view
+            pose = view.predicted_pose(key)
+            if pose is None:
+                pose = view.pose_estimate(key)
+            self._poses[key] = pose
+        return pose
+
     # ------------------------------------------------------------------------------------- judgement
-    def innovation(self, c: Candidate, view: SessionView) -> tuple[np.ndarray, np.ndarray, float]:
+    def innovation(self, c: Candidate, view: SessionView | None = None, exact: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
         """``(e, S, d²)`` of candidate ``c`` against the current estimate (see module docstring)."""
-        e, Ha, Hb = between_jacobians(view.pose_estimate(c.key_from), view.pose_estimate(c.key_to), c.T_from_to)
+        if view is not None and view is not self._view:
+            self._begin(view)
+        T_a, T_b = self._pose(c.key_from), self._pose(c.key_to)
+        e, Ha, Hb = between_jacobians(T_a, T_b, c.T_from_to)
         entry = self._entries[c.index]
-        if self.config.covariance == "joint":
-            P = view.joint_marginal_covariance(c.key_from, c.key_to)
+        mode = "joint" if exact else self.config.covariance
+        S = None
+        if mode == "path":
+            rel = self._paths.relative(c.key_from, c.key_to, T_b)
+            if rel is not None:
+                S = Hb @ rel @ Hb.T + entry.R
+        if S is None and mode == "joint" and self._view.predicted_pose(c.key_from) is None and \
+                self._view.predicted_pose(c.key_to) is None:
+            P = self._view.joint_marginal_covariance(c.key_from, c.key_to)
             H = np.hstack([Ha, Hb])
             S = H @ P @ H.T + entry.R
-        else:
-            later = max(c.key_from, c.key_to, key=lambda k: self._age(k))
+        if S is None:
+            later = max(c.key_from, c.key_to)
             H = Hb if later == c.key_to else Ha
-            S = H @ self._marginal(view, later) @ H.T + entry.R
-        d2 = float(e @ np.linalg.solve(S, e))
+            S = H @ self._marginal(later) @ H.T + entry.R
+        d2 = _mahalanobis2(e, S)
         return e, S, d2
 
-    def _age(self, key: int) -> int:
-        return key  # keys of one robot grow with the index; the larger is the later pose
+    def _marginal(self, key: int) -> np.ndarray:
+        if key not in self._marginals:
+            if self._view.predicted_pose(key) is not None:  # not in iSAM2 yet: the gate is as weak as it gets
+                self._marginals[key] = np.eye(6) * 1e6
+            else:
+                self._marginals[key] = self._view.pose_marginal_covariance(key)
+        return self._marginals[key]
 
-    def _marginal(self, view: SessionView, key: int) -> np.ndarray:
-        cache = self._marginals[1]
-        if key not in cache:
-            cache[key] = view.pose_marginal_covariance(key)
-        return cache[key]
+    @staticmethod
+    def _ratio(entry: _Entry, S: np.ndarray) -> float:
+        """Gate power: the prediction's variance relative to the measurement's (1 = as certain as it)."""
+        if not np.all(np.isfinite(S)):
+            return float("inf")
+        return float(np.max(np.linalg.eigvals(np.linalg.solve(entry.R, S - entry.R)).real))
 
-    def _judge_pending(self, view: SessionView) -> list[Decision]:
+    def _reject_reason(self, c: Candidate, d2: float) -> str:
+        return (f"{_who(c)}: d²={d2:.1f} > χ²(6, {self.config.gate_probability})={self.gate:.1f} against the "
+                "current estimate")
+
+    def _judge_pending(self) -> list[Decision]:
         changes: list[Decision | None] = []
         weak: list[tuple[int, float, float]] = []
         for index in self._pending:
             entry = self._entries[index]
             entry.reviews += 1
             c = entry.candidate
-            _, S, d2 = self.innovation(c, view)
+            if entry.gated is None or self.config.covariance != "path" or (
+                    entry.gated[0] != self._paths.version and entry.reviews % self.config.regate_every == 0):
+                # Re-gate only when a path between existing poses may have changed (a closure came or went).
+                _, S, d2 = self.innovation(c)
+                ratio = self._ratio(entry, S)
+                if self.config.refine_weak and ratio > self.config.weak_gate_ratio and d2 <= self.gate:
+                    _, S, d2 = self.innovation(c, exact=True)
+                    ratio = self._ratio(entry, S)
+                entry.gated = (self._paths.version, d2, ratio)
+            _, d2, ratio = entry.gated
             if d2 > self.gate:
-                changes.append(self._set(entry, Status.REJECTED,
-                                         f"{_who(c)}: d²={d2:.1f} > χ²(6, {self.config.gate_probability})"
-                                         f"={self.gate:.1f} against the current estimate"))
+                changes.append(self._set(entry, Status.REJECTED, self._reject_reason(c, d2)))
                 continue
-            # Gate power: the prediction's variance relative to the measurement's (1 = as certain as it).
-            ratio = float(np.max(np.linalg.eigvals(np.linalg.solve(entry.R, S - entry.R)).real))
-            if ratio <= self.config.weak_gate_ratio:
-                changes.append(self._accept(entry, view, f"d²={d2:.1f} ≤ χ²(6, {self.config.gate_probability})="
-                                            f"{self.gate:.1f}, prediction/measurement variance {ratio:.1f}"))
-            else:
-                weak.append((index, d2, ratio))
+            weak.append((index, d2, ratio))
         still: list[int] = []
         if weak:
-            support = [i for i, e in self._entries.items() if e.status is Status.ACCEPTED
-                       and e.batch >= self._reviews - self.config.max_pending_reviews]
-            pool = [i for i, _, _ in weak] + support[-self.config.max_support:]
-            clique = set(self._max_clique(pool, view))
+            support: list[int] = []
+            for i in reversed(self._accepted):
+                if len(support) == self.config.max_support:
+                    break
+                e = self._entries[i]
+                if e.status is Status.ACCEPTED and e.batch >= self._reviews - self.config.max_pending_reviews:
+                    support.append(i)
+            pool = [i for i, _, _ in weak] + support[::-1]
+            key = tuple(pool)
+            if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
+                self._clique_memo = (key, set(self._max_clique(pool)))
+            clique = self._clique_memo[1]
             for index, d2, ratio in weak:
                 entry = self._entries[index]
-                why = (f"d²={d2:.1f} ≤ {self.gate:.1f} but a weak gate (prediction/measurement variance "
-                       f"{ratio:.0f} > {self.config.weak_gate_ratio:g})")
-                if index in clique and len(clique) >= self.config.min_support:
-                    changes.append(self._accept(entry, view, f"{why}; in a mutually consistent set of "
-                                                f"{len(clique)} (PCM maximum clique over {len(pool)})"))
+                strong = ratio <= self.config.weak_gate_ratio
+                why = (f"d²={d2:.1f} ≤ {self.gate:.1f}, " + (f"prediction/measurement variance {ratio:.1f}" if strong
+                       else f"a weak gate (prediction/measurement variance {ratio:.0f} > "
+                       f"{self.config.weak_gate_ratio:g})"))
+                if strong or (index in clique and len(clique) >= self.config.min_support):
+                    changes.append(self._accept(entry, f"{why}; in a mutually consistent set of {len(clique)} "
+                                                f"(PCM maximum clique over {len(pool)})"))
                 elif entry.reviews >= self.config.max_pending_reviews:
                     changes.append(self._set(entry, Status.REJECTED,
                                              f"{_who(entry.candidate)}: {why}; no consistent set of "
@@ -196,24 +303,38 @@ class ConsistencyVerifier(Verifier):
         self._pending = still
         return [c for c in changes if c is not None]
 
-    def _accept(self, entry: _Entry, view: SessionView, why: str) -> Decision:
-        kernel = self._kernel(entry, view)
-        return self._set(entry, Status.ACCEPTED,
-                         f"{_who(entry.candidate)}: {why}; behind a {kernel.name} kernel (k={kernel.parameter:g})",
-                         kernel)
+    def _accept(self, entry: _Entry, why: str) -> Decision | None:
+        kernel = self._kernel(entry)
+        c = entry.candidate
+        decision = self._set(entry, Status.ACCEPTED,
+                             f"{_who(c)}: {why}; behind a {kernel.name} kernel (k={kernel.parameter:g})", kernel)
+        self._link(entry, True)
+        self._accepted.append(c.index)
+        self._accepted_at.append((self._reviews, c.index))
+        return decision
 
-    def _pair(self, i: Candidate, j: Candidate, view: SessionView) -> bool:
+    def _link(self, entry: _Entry, active: bool) -> None:
+        c = entry.candidate
+        if entry.edge is None:
+            if active:
+                entry.edge = self._paths.add(c.key_from, c.key_to, entry.R, self._pose(c.key_to))
+        else:
+            self._paths.set_active(entry.edge, active)
+
+    def _pair(self, i: Candidate, j: Candidate) -> bool:
         key = (i.index, j.index)
         found = self._pairs.get(key)
         if found is None:
-            found = self._pairs[key] = self.pair_consistent(i, j, view)[0]
+            found = self._pairs[key] = self.pair_consistent(i, j)[0]
         return found
 
-    def pair_consistent(self, i: Candidate, j: Candidate, view: SessionView) -> tuple[bool, float]:
+    def pair_consistent(self, i: Candidate, j: Candidate, view: SessionView | None = None) -> tuple[bool, float]:
         """PCM's test: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within the χ² gate, with the
         covariance of both measurements (the estimate's own uncertainty along the cycle is neglected: for
         competing hypotheses of one edge it is zero)."""
-        est = view.pose_estimate
+        if view is not None and view is not self._view:
+            self._begin(view)
+        est = self._pose
         B = est(i.key_to).between(est(j.key_to))
         A = est(j.key_from).between(est(i.key_from))
         zj_inv = j.T_from_to.inverse()
@@ -223,16 +344,16 @@ class ConsistencyVerifier(Verifier):
         Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
         Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
         S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
-        d2 = float(e @ np.linalg.solve(S, e))
+        d2 = _mahalanobis2(e, S)
         return d2 <= self.gate, d2
 
-    def _max_clique(self, indices: list[int], view: SessionView) -> list[int]:
+    def _max_clique(self, indices: list[int]) -> list[int]:
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
-        adj = [set() for _ in range(n)]
+        adj: list[set[int]] = [set() for _ in range(n)]
         for p in range(n):
             for q in range(p + 1, n):
-                if self._pair(cands[p], cands[q], view):
+                if self._pair(cands[p], cands[q]):
                     adj[p].add(q)
                     adj[q].add(p)
         best: list[int] = []
@@ -252,38 +373,50 @@ class ConsistencyVerifier(Verifier):
         expand([], list(range(n)))
         return [indices[k] for k in best]
 
-    def _fit_check(self, view: SessionView, full: bool) -> list[Decision]:
+    def _residual2(self, entry: _Entry) -> float:
+        c = entry.candidate
+        e, _, _ = between_jacobians(self._pose(c.key_from), self._pose(c.key_to), c.T_from_to)
+        return float(e @ entry.info @ e)
+
+    def _fit_check(self, full: bool) -> list[Decision]:
         changes = []
         horizon = self._reviews - self.config.recent_batches
-        for entry in list(self._entries.values()):
+        if full:
+            entries = list(self._entries.values())
+        else:  # only the recently accepted: walk the acceptance log back to the horizon
+            recent = []
+            for review, index in reversed(self._accepted_at):
+                if review < horizon:
+                    break
+                recent.append(index)
+            entries = [self._entries[i] for i in sorted(set(recent))]
+        for entry in entries:
             if entry.status is not Status.ACCEPTED or entry.batch == self._reviews or (
                     not full and entry.batch < horizon):
                 continue
-            c = entry.candidate
-            e, _, _ = between_jacobians(view.pose_estimate(c.key_from), view.pose_estimate(c.key_to), c.T_from_to)
-            r2 = float(e @ entry.info @ e)
+            r2 = self._residual2(entry)
             if r2 > self.retract_gate:
                 changes.append(self._set(entry, Status.RETRACTED,
-                                         f"{_who(c)}: no longer fits: whitened residual² {r2:.1f} > χ²(6, "
-                                         f"{self.config.retract_probability})={self.retract_gate:.1f}"))
+                                         f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
+                                         f"χ²(6, {self.config.retract_probability})={self.retract_gate:.1f}"))
+                self._link(entry, False)
         return changes
 
-    def _readmit(self, view: SessionView) -> list[Decision]:
+    def _readmit(self) -> list[Decision]:
         changes = []
         for entry in list(self._entries.values()):
             if entry.status is not Status.RETRACTED:
                 continue
-            c = entry.candidate
-            e, _, _ = between_jacobians(view.pose_estimate(c.key_from), view.pose_estimate(c.key_to), c.T_from_to)
-            r2 = float(e @ entry.info @ e)
+            r2 = self._residual2(entry)
             if r2 <= self.gate:
                 changes.append(self._set(entry, Status.ACCEPTED,
-                                         f"{_who(c)}: re-admitted: fits the estimate again, whitened residual² "
-                                         f"{r2:.1f} ≤ {self.gate:.1f}",
-                                         self._kernel(entry, view)))
+                                         f"{_who(entry.candidate)}: re-admitted: fits the estimate again, whitened "
+                                         f"residual² {r2:.1f} ≤ {self.gate:.1f}", self._kernel(entry)))
+                self._link(entry, True)
+                self._accepted_at.append((self._reviews, entry.candidate.index))
         return changes
 
-    def _kernel(self, entry: _Entry, view: SessionView) -> RobustKernel:
+    def _kernel(self, entry: _Entry) -> RobustKernel:
         """The client's kernel, else the default widened so the closure's current whitened residual sits in its
         quadratic region: a closure that passed the gate with a large innovation (drift) must be able to pull
         the map, or its residual stays large and the fit check retracts it."""
@@ -293,9 +426,7 @@ class ConsistencyVerifier(Verifier):
             return RobustKernel(name=name, parameter=parameter)
         name, parameter, _ = make_kernel(None, self.config.default_kernel)
         if parameter is not None:
-            e, _, _ = between_jacobians(view.pose_estimate(c.key_from), view.pose_estimate(c.key_to), c.T_from_to)
-            residual = float(np.sqrt(e @ entry.info @ e))
-            parameter = float(max(parameter, np.ceil(2 * residual)))
+            parameter = float(max(parameter, np.ceil(2 * np.sqrt(self._residual2(entry)))))
         return RobustKernel(name=name, parameter=parameter)
 
     def _set(self, entry: _Entry, status: Status, reason: str, kernel: RobustKernel | None = None
@@ -303,11 +434,21 @@ class ConsistencyVerifier(Verifier):
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
         entry.status = status
         entry.batch = self._reviews
+        entry.reason, entry.kernel = reason, kernel
         return None if unchanged else Decision(entry.candidate, status, reason, kernel)
 
     @property
     def statuses(self) -> dict[int, Status]:
         return {i: e.status for i, e in self._entries.items()}
+
+
+def _mahalanobis2(e: np.ndarray, S: np.ndarray) -> float:
+    """``eᵀS⁻¹e``; infinite when the estimate has degenerated (non-finite or singular), so the test fails."""
+    try:
+        d2 = float(e @ np.linalg.solve(S, e))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return d2 if np.isfinite(d2) else float("inf")
 
 
 def _who(c: Candidate) -> str:
@@ -317,5 +458,7 @@ def _who(c: Candidate) -> str:
 
 
 def _covariance(noise: gtsam.noiseModel.Base) -> np.ndarray:
+    if isinstance(noise, gtsam.noiseModel.Robust):
+        noise = noise.noise()
     R = noise.R()
     return np.linalg.inv(R.T @ R)

@@ -10,10 +10,12 @@ import gtsam
 import numpy as np
 import pytest
 
+from backend.conventions import PoseKey
 from backend.io.graphs import Edge, PoseGraph
 from backend.replay import parse_factors, wire_pose
 from backend.session import Session
 from backend.verification import ConsistencyConfig, ConsistencyVerifier, between_jacobians
+from backend.verification.geometry import PathCovariance
 
 
 def _load_outliers():
@@ -141,13 +143,61 @@ def test_group_of_consistent_false_closures_refused_together():
 def test_accepted_closure_retracted_when_it_stops_fitting():
     g = _graph()
     truth = _truth(60)
-    # A subtle false closure that passes the gate on its own (0.4 m off, inside the drift), then is
-    # contradicted by the true closures that follow it.
+    # A subtle false closure that passes a weak gate on its own (0.4 m off, inside the drift of the newest pose's
+    # marginal), then is contradicted by the true closures that follow it. The default path gate rejects it
+    # outright (test_subtle_false_closure_rejected_by_the_path_gate).
     z = truth[2].between(truth[42]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.4, 0])))
-    session = _run(_with_extra(g, {42: [_closure(2, 42, z, "false-subtle")]}))
+    session = _run(_with_extra(g, {42: [_closure(2, 42, z, "false-subtle")]}),
+                   ConsistencyVerifier(ConsistencyConfig(covariance="newest")))
     history = [d.status for d in session.decisions if d.id == "false-subtle"]
     assert "accepted" in history and "retracted" in history[history.index("accepted"):]
     assert _status(session)["false-subtle"] != "accepted"
+
+
+def test_subtle_false_closure_rejected_by_the_path_gate():
+    g = _graph()
+    truth = _truth(60)
+    z = truth[2].between(truth[42]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.4, 0])))
+    session = _run(_with_extra(g, {42: [_closure(2, 42, z, "false-subtle")]}))
+    assert _status(session)["false-subtle"] == "rejected"
+    assert all(v == "accepted" for k, v in _status(session).items() if k.startswith("true-"))
+
+
+def test_closures_judged_in_decide_ride_in_their_batch():
+    """A closure to the pose its batch creates is accepted in ``decide``: one iSAM2 update per batch."""
+    g = _graph()
+    session = _run(outliers.labelled_stream(g, "random", 0.0, 0)[0])
+    first = {}
+    for d in session.decisions:
+        first.setdefault(d.id, d.status)
+    trues = [v for k, v in first.items() if k.startswith("true-")]
+    # The first closures of the first lap are weakly gated (40 poses of odometry) and wait for support.
+    assert len(trues) == 20 and sum(v == "accepted" for v in trues) >= 15
+
+
+def test_path_bound_is_conservative_against_the_joint_marginal():
+    """The path bound of the relative covariance is never tighter than iSAM2's exact joint marginal."""
+    g = _graph()
+    session = _run(outliers.labelled_stream(g, "random", 0.0, 0)[0])
+    paths = PathCovariance()
+    for r in session.records:
+        f = r.gtsam_factor
+        if isinstance(f, gtsam.BetweenFactorPose3) and r.active and r.candidate is None:
+            R = f.noiseModel().R()
+            paths.add(f.keys()[0], f.keys()[1], np.linalg.inv(R.T @ R), session.pose_estimate(f.keys()[1]))
+
+    def key(i: int) -> int:
+        return session.codec.pose(PoseKey("r", i))
+
+    b = key(59)
+    for i in (0, 13, 30, 55):
+        a = key(i)
+        P = session.joint_marginal_covariance(a, b)
+        h = session.pose_estimate(a).between(session.pose_estimate(b))
+        J = np.hstack([-h.inverse().AdjointMap(), np.eye(6)])
+        exact = J @ P @ J.T
+        bound = paths.relative(a, b, session.pose_estimate(b))
+        assert np.linalg.eigvals(np.linalg.solve(exact, bound)).real.min() >= 0.99
 
 
 def test_same_stream_same_decisions():
