@@ -23,6 +23,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+from report import markdown_table  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
 from backend.conventions import PoseKey
@@ -169,11 +170,7 @@ HTTP_COLUMNS = ["dataset", "session_stream_s", "http_stream_s", "http_ratio", "h
 
 
 def table(rows: list[dict], columns: list[str] = COLUMNS) -> str:
-    def cell(v):
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(cell(r[c]) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_table(rows, columns)
 
 
 def main(argv: list[str] | None = None) -> int:

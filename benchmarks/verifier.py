@@ -23,6 +23,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+from report import markdown_table  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
 from backend.conventions import PoseKey
@@ -101,11 +102,7 @@ COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "
 
 
 def table(rows: list[dict]) -> str:
-    def cell(v):
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(cell(r[c]) for c in COLUMNS) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_table(rows, COLUMNS)
 
 
 def main(argv: list[str] | None = None) -> int:
