@@ -145,7 +145,14 @@ EUROC_PARAMS = {"accel_noise_density": 2.0e-3, "gyro_noise_density": 1.6968e-4,
                 "bias_prior_sigmas": [0.5] * 3 + [0.1] * 3, "max_sample_gap_s": 0.05}
 
 
-def euroc_setup(seed: int = 0, keyframe_hz: float = 5.0, fix_hz: float = 1.0) -> dict:
+def scaled_noise(params: dict, scale: float) -> dict:
+    """IMU parameters with the four noise figures multiplied by ``scale`` (datasheet figures are often optimistic:
+    compare the dead-reckoning drift with the drift they predict)."""
+    keys = ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk", "gyro_bias_random_walk")
+    return {k: (v * scale if k in keys else v) for k, v in params.items()}
+
+
+def euroc_setup(seed: int = 0, keyframe_hz: float = 5.0, fix_hz: float = 1.0, noise_scale: float = 1.0) -> dict:
     imu, gt = _euroc_truth()
     rng = np.random.default_rng(seed)
     step = int(round(20.0 / keyframe_hz))
@@ -164,7 +171,7 @@ def euroc_setup(seed: int = 0, keyframe_hz: float = 5.0, fix_hz: float = 1.0) ->
         factor = {"type": "imu", "from": _key(n - 1), "to": _key(n), "to_stamp": t,
                   "samples": _rows(_window(imu, float(gt[kf_rows[n - 1], 0]), t))}
         if n == 1:
-            factor.update(params=EUROC_PARAMS, from_velocity=_gt_velocity(gt, kf_rows[0]).tolist(),
+            factor.update(params=scaled_noise(EUROC_PARAMS, noise_scale), from_velocity=_gt_velocity(gt, kf_rows[0]).tolist(),
                           from_velocity_sigma=0.1)
         batch = [factor]
         if n % fix_every == 0:
@@ -251,8 +258,8 @@ def stream_http(keyframes: list[list[dict]], first_post: int, per_post: int) -> 
                                 "factorization": info.get("factorization")}
 
 
-def run(dataset: str, per_post: int, seed: int) -> dict:
-    setup = kitti_setup() if dataset == "kitti" else euroc_setup(seed)
+def run(dataset: str, per_post: int, seed: int, noise_scale: float = 1.0) -> dict:
+    setup = kitti_setup() if dataset == "kitti" else euroc_setup(seed, noise_scale=noise_scale)
     score = score_kitti if dataset == "kitti" else score_euroc
     incremental, final, timing = stream_http(setup["keyframes"], setup["first_post"], per_post)
     row = {"dataset": dataset, "keyframes": len(setup["keyframes"]), "imu_samples": setup["imu_samples"]}
@@ -276,8 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--keyframes-per-post", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0, help="euroc: seed of the position-fix noise")
+    parser.add_argument("--noise-scale", type=float, default=1.0,
+                        help="euroc: multiply sensor.yaml's noise densities and random walks by this")
     args = parser.parse_args(argv)
-    row = run(args.dataset, args.keyframes_per_post, args.seed)
+    row = run(args.dataset, args.keyframes_per_post, args.seed, args.noise_scale)
+    row["noise_scale"] = args.noise_scale
     text = json.dumps(row, indent=2)
     sys.stdout.write(text + "\n")
     if args.json is not None:
