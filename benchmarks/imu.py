@@ -171,7 +171,8 @@ def euroc_setup(seed: int = 0, keyframe_hz: float = 5.0, fix_hz: float = 1.0, no
         factor = {"type": "imu", "from": _key(n - 1), "to": _key(n), "to_stamp": t,
                   "samples": _rows(_window(imu, float(gt[kf_rows[n - 1], 0]), t))}
         if n == 1:
-            factor.update(params=scaled_noise(EUROC_PARAMS, noise_scale), from_velocity=_gt_velocity(gt, kf_rows[0]).tolist(),
+            factor.update(params=scaled_noise(EUROC_PARAMS, noise_scale),
+                          from_velocity=_gt_velocity(gt, kf_rows[0]).tolist(),
                           from_velocity_sigma=0.1)
         batch = [factor]
         if n % fix_every == 0:
