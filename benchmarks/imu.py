@@ -180,6 +180,7 @@ def euroc_setup(seed: int = 0, keyframe_hz: float = 5.0, fix_hz: float = 1.0, no
             batch.append({"type": "position", "key": _key(n), "position": noisy.tolist(), "sigmas": [0.05] * 3})
         factors_by_kf.append(batch)
     return {"keyframes": factors_by_kf, "first_post": int(keyframe_hz) + 1, "gt": gt, "imu": imu,
+            "imu_params": scaled_noise(EUROC_PARAMS, noise_scale),
             "kf_rows": kf_rows,
             "imu_samples": sum(len(f["samples"]) for b in factors_by_kf for f in b if f["type"] == "imu")}
 
@@ -208,7 +209,8 @@ def dead_reckoning(setup: dict, trajectory: dict, windows=(1.0, 2.0, 5.0), every
     imu, gt, rows = setup["imu"], setup["gt"], setup["kf_rows"]
     biases = np.asarray([b if b is not None else [np.nan] * 6 for b in trajectory["robots"][ROBOT]["bias"]])
     kf_t = gt[rows, 0]
-    p = ImuParams(**EUROC_PARAMS)
+    noise = setup["imu_params"]
+    p = ImuParams(**noise)
     out = {}
     for w in windows:
         drift, rot, predicted = [], [], []
@@ -218,7 +220,7 @@ def dead_reckoning(setup: dict, trajectory: dict, windows=(1.0, 2.0, 5.0), every
             ta, tb = float(gt[k0, 0]), float(gt[k1, 0])
             b = biases[min(int(np.searchsorted(kf_t, ta)), len(biases) - 1)]
             acc, gyro, dt = imu_core.resample(_window(imu, ta, tb), ta, tb, p)
-            params = ImuParams(**{**EUROC_PARAMS, "initial_bias": b.tolist()})
+            params = ImuParams(**{**noise, "initial_bias": b.tolist()})
             pim = imu_core.preintegrate(params, acc, gyro, dt)
             state = gtsam.NavState(_gt_pose(gt[k0]), _gt_velocity(gt, k0))
             nav = pim.predict(state, imu_core.initial_bias(params))
