@@ -214,8 +214,9 @@ class SessionHost:
 
 
 HANDLERS = ("apply", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
-#: Seconds without a request after which the host prepares the trajectory arrays (10k poses: ~60 ms of work).
-PREPARE_AFTER_S = 0.02
+#: Seconds without a request after which the host prepares the trajectory arrays (10k poses: ~60 ms of work that
+#: a write arriving meanwhile would wait behind): longer than the gap between posts of a robot streaming at 10 Hz.
+PREPARE_AFTER_S = 0.15
 #: Requests that leave the session as it is: served even in the middle of a refinement.
 READS = frozenset({"trajectory", "pose", "decisions", "info", "export_graph"})
 
@@ -272,7 +273,7 @@ class _HostLoop:
         """The next request, or None after an idle refinement ran instead."""
         session = self.host.session
         if session.arrays_stale() and not self.conn.poll(PREPARE_AFTER_S):
-            # Quiet for a moment (a stream sends back to back): build the trajectory the next reader will want.
+            # Quiet for a while (no stream in progress): build the trajectory the next reader will want.
             session.trajectory_arrays()
         idle_s = self.host.host.idle_refine_s
         timeout = None
