@@ -270,24 +270,30 @@ class _HostLoop:
             self.conn.send(self.serve(request))
 
     def _next_request(self) -> dict | None:
-        """The next request, or None after an idle refinement ran instead."""
+        """The next request, or None after idle work ran instead. Both kinds of idle work count time since the
+        last *write* (reads change nothing), so a reader polling often never starves them: after
+        ``PREPARE_AFTER_S`` the trajectory the next reader will want is built, after ``idle_refine_s`` the map
+        is refined."""
         session = self.host.session
-        if session.arrays_stale() and not self.conn.poll(PREPARE_AFTER_S):
-            # Quiet for a while (no stream in progress): build the trajectory the next reader will want.
+        since_write = time.monotonic() - self.last_write
+        if session.arrays_stale() and since_write >= PREPARE_AFTER_S and not self.conn.poll(0):
             session.trajectory_arrays()
-        idle_s = self.host.host.idle_refine_s
-        timeout = None
+        waits = []
+        if session.arrays_stale():
+            waits.append(PREPARE_AFTER_S - since_write)
         if self.host.wants_refine():
-            timeout = max(0.0, idle_s - (time.monotonic() - self.last_write))
+            waits.append(self.host.host.idle_refine_s - since_write)
+        timeout = max(0.0, min(waits)) if waits else None
         try:
-            if not self.conn.poll(timeout):
-                self.publish(1)
-                self.host.idle(self._interrupted)
-                self.publish(0)
-                return None
-            return self.conn.recv()
+            if self.conn.poll(timeout):
+                return self.conn.recv()
         except EOFError:
             return {"op": "stop"}
+        if self.host.wants_refine() and time.monotonic() - self.last_write >= self.host.host.idle_refine_s:
+            self.publish(1)
+            self.host.idle(self._interrupted)
+            self.publish(0)
+        return None
 
     def _interrupted(self) -> bool:
         """Polled between refinement iterations: answer reads, stop for a write."""
