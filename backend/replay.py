@@ -3,7 +3,7 @@
 The stream is in wire format (the dicts a client POSTs), one batch per pose in index order: the batch that adds
 pose ``k`` carries every edge whose later endpoint is ``k``. The edge joining ``k`` to ``k-1`` (else the first edge
 to an earlier pose) is the ``between`` that creates ``k`` and comes first; every other edge is a
-``loop_closure`` candidate.
+``loop_closure`` candidate. Poses of a 2D graph also get a planarity prior (see :func:`planarity_prior`).
 The same stream feeds an in-process :class:`~backend.session.Session` and the HTTP client, so both replay
 identically.
 """
@@ -72,7 +72,30 @@ def graph_stream(graph: PoseGraph, robot: str = "r", with_ids: bool = True) -> I
             if with_ids:
                 factor["id"] = f"e{n}"
             factors.append(factor)
+        if graph.planar and creator is not None:
+            factors.append(planarity_prior(key_of(robot, k), edges[0][1], f"planar{k}" if with_ids else None))
         yield StreamBatch(k, factors, [e for _, e in edges])
+
+
+#: In-plane sigmas of a planarity prior: "infinite", so it says nothing about x, y and heading.
+PLANAR_FREE_SIGMA = 1e6
+
+
+def planarity_prior(key: str, creator: Edge, factor_id: str | None) -> dict:
+    """A prior on roll, pitch and z only, for a pose of a 2D graph lifted to SE(3).
+
+    Relative factors alone leave the out-of-plane block of a lifted 2D graph nearly singular at scale (measured on
+    w10000 at pose 4110: a tz direction with eigenvalue 7e-10 against a largest diagonal of 1e8, which makes
+    iSAM2's Cholesky throw where Pose2 streams on). A planar robot knows its roll, pitch and z are zero, and this
+    prior says so: at any planar solution its residual is exactly zero, so the graph's own error is unchanged.
+    Its out-of-plane sigma is the creating edge's (as tight as that edge's tightest in-plane direction).
+    """
+    sigma = float(1.0 / np.sqrt(creator.information[0, 0]))
+    factor = {"type": "prior", "key": key, "pose": {"t": [0.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]},
+              "sigmas": [sigma, sigma, PLANAR_FREE_SIGMA, PLANAR_FREE_SIGMA, PLANAR_FREE_SIGMA, sigma]}
+    if factor_id is not None:
+        factor["id"] = factor_id
+    return factor
 
 
 def _creator(k: int, edges: list[tuple[int, Edge]]) -> int | None:

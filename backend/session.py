@@ -59,8 +59,9 @@ class SessionConfig(BaseModel):
         default=True, description="Use QR where Cholesky cannot solve (and for a while after repeated failures)."
     )
     qr_window: int = Field(
-        default=500, ge=0, description="A second Cholesky failure within this many batches switches to QR until "
-        "the next checkpoint (refine or periodic re-seed).")
+        default=0, ge=0, description="A second Cholesky failure within this many batches switches to QR until "
+        "the next checkpoint. Off by default: on w10000 re-seeding with LM on Cholesky at each of 9 failures "
+        "streamed all 10,000 poses in 173 s, while QR after the second failure had not finished in 2,050 s.")
     relinearize_threshold: float = Field(default=0.1, gt=0)
     relinearize_skip: int = Field(default=10, ge=1)
     settle_min_created: int = Field(

@@ -27,7 +27,7 @@ from report import markdown_table  # beside this script (benchmarks/ is not a pa
 
 from backend import catalogue
 from backend.conventions import PoseKey
-from backend.replay import ANCHOR_SIGMA, batch_lm, dataset_graph, graph_stream, parse_factors
+from backend.replay import batch_lm, dataset_graph, graph_stream, parse_factors
 from backend.session import Session
 from backend.verification.robust import DEFAULT_PARAMETERS
 
@@ -42,10 +42,10 @@ class RawLoop:
         self.estimates: dict[int, gtsam.Pose3] = {}
         self.kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(DEFAULT_PARAMETERS["cauchy"])
 
-    def factor(self, a: int | None, b: int, T: gtsam.Pose3, info: np.ndarray | None, sigma: float | None,
+    def factor(self, a: int | None, b: int, T: gtsam.Pose3, info: np.ndarray | None, sigmas: list[float] | None,
                loop: bool) -> gtsam.NonlinearFactor:
         if a is None:
-            return gtsam.PriorFactorPose3(b, T, gtsam.noiseModel.Isotropic.Sigma(6, sigma))
+            return gtsam.PriorFactorPose3(b, T, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float)))
         noise = gtsam.noiseModel.Gaussian.Information(info)
         if loop:
             noise = gtsam.noiseModel.Robust.Create(self.kernel, noise)
@@ -57,6 +57,8 @@ class RawLoop:
             graph.add(self.factor(*f))
         values = gtsam.Values()
         for new, other, T, forward in created:
+            if values.exists(new) or new in self.estimates:  # a prior on a pose this batch (or an earlier one) made
+                continue
             base = self.estimates.get(other)
             if base is None:  # the anchor: T is the absolute pose
                 values.insert(new, T)
@@ -74,11 +76,11 @@ def _raw_inputs(session: Session, batch, specs) -> tuple[list, list]:
     factors = []
     for spec in specs:
         if spec.type == "prior":
-            factors.append((None, key(batch.index), spec.T_world_body, None, ANCHOR_SIGMA, False))
+            factors.append((None, key(batch.index), spec.T_world_body, None, spec.sigmas, False))
     for spec, edge in zip([s for s in specs if s.type != "prior"], batch.edges, strict=True):
         factors.append((key(edge.i), key(edge.j), edge.T_i_j, edge.information, None, spec.type == "loop_closure"))
     created = []
-    for spec in specs:
+    for spec in sorted(specs, key=lambda s: s.type == "prior"):  # betweens first: a planarity prior never creates
         if spec.type == "prior":
             created.append((session.codec.pose(PoseKey.parse(spec.key)), None, spec.T_world_body, True))
         elif spec.type == "between":

@@ -14,10 +14,12 @@ from backend.factors.specs import BetweenFactor, LoopClosureFactor, PriorFactor
 from backend.io.graphs import read_graph
 from backend.replay import (
     ANCHOR_SIGMA,
+    PLANAR_FREE_SIGMA,
     batch_lm,
     dataset_graph,
     graph_stream,
     parse_factors,
+    planarity_prior,
     session_values,
 )
 from backend.session import Session
@@ -58,7 +60,12 @@ def test_graph_stream_one_batch_per_pose_prior_first():
     first = batches[0].factors
     assert [f["type"] for f in first] == ["prior"]
     assert first[0]["key"] == "t/0" and first[0]["sigmas"] == [ANCHOR_SIGMA] * 6 and first[0]["id"] == "prior"
-    kinds = [[(f["type"], f["from"], f["to"], f["id"]) for f in b.factors] for b in batches[1:]]
+    # A 2D graph: every created pose also gets a planarity prior, last in its batch.
+    for b in batches[1:]:
+        planar = b.factors[-1]
+        assert planar["type"] == "prior" and planar["key"] == f"t/{b.index}" and planar["id"] == f"planar{b.index}"
+        assert planar["sigmas"][2:5] == [PLANAR_FREE_SIGMA] * 3 and planar["sigmas"][0] == planar["sigmas"][5]
+    kinds = [[(f["type"], f["from"], f["to"], f["id"]) for f in b.factors[:-1]] for b in batches[1:]]
     assert kinds == [
         [("between", "t/0", "t/1", "e0")],
         [("between", "t/1", "t/2", "e1")],
@@ -78,6 +85,21 @@ def test_graph_stream_one_batch_per_pose_prior_first():
     assert isinstance(parse_factors(first)[0], PriorFactor)
 
 
+def test_planarity_prior_is_silent_on_planar_poses_and_pins_the_out_of_plane_ones():
+    graph = tiny_graph()
+    spec = parse_factors([planarity_prior("t/1", graph.edges[0], None)])[0]
+    factor = gtsam.PriorFactorPose3(gtsam.symbol("x", 1), spec.T_world_body, spec.noise_model)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x, y, theta = rng.uniform(-100, 100), rng.uniform(-100, 100), rng.uniform(-np.pi, np.pi)
+        values = gtsam.Values()
+        values.insert(gtsam.symbol("x", 1), gtsam.Pose3(gtsam.Rot3.Rz(theta), np.array([x, y, 0.0])))
+        assert factor.error(values) < 1e-7  # planar: nothing to say
+        tilted = gtsam.Values()
+        tilted.insert(gtsam.symbol("x", 1), gtsam.Pose3(gtsam.Rot3.Ypr(theta, 0.05, 0.0), np.array([x, y, 0.5])))
+        assert factor.error(tilted) > 1e-4 * factor.error(values) + 1e-3  # out of plane: penalised
+
+
 def test_graph_stream_without_ids():
     batches = list(graph_stream(tiny_graph(), with_ids=False))
     assert all("id" not in f for b in batches for f in b.factors)
@@ -90,7 +112,8 @@ def test_tiny_stream_through_a_session_reaches_the_batch_solution():
     for b in graph_stream(graph):
         result = s.apply(parse_factors(b.factors))
         assert all(r.status in ("applied", "accepted") for r in result.factors)
-    assert s.num_poses == 5 and s.num_factors == 1 + len(graph.edges)
+    # anchor + every edge + one planarity prior per created pose (4)
+    assert s.num_poses == 5 and s.num_factors == 1 + len(graph.edges) + 4
     assert [d.id for d in s.decisions] == ["e2", "e5"]
     s.refine()
     key = lambda i: s.codec.pose(PoseKey("r", i))  # noqa: E731
@@ -130,8 +153,8 @@ def test_intel_stream_and_refine_match_batch_lm():
 
 
 def test_manhattan_streams_through_the_indeterminate_system():
-    """manhattan hits an indeterminate system under Cholesky near pose 1405; the session recovers and keeps
-    streaming. (The full stream takes ~30 s here, so only its first 1500 poses.)"""
+    """Raw Cholesky iSAM2 throws on manhattan (pose 1261 here); the session streams through on Cholesky (the
+    planarity priors of the replay stream, and LM re-seeds if it still throws). First 1500 poses only (speed)."""
     graph = catalogue_graph("manhattan")
     s = Session()
     factorizations = set()
@@ -143,4 +166,4 @@ def test_manhattan_streams_through_the_indeterminate_system():
     assert s.num_poses == 1500
     assert s.latest_pose("r")[0] == PoseKey("r", 1499)
     assert all(r.active for r in s.records)  # nothing was lost on the way
-    assert "QR" in factorizations
+    assert factorizations == {"CHOLESKY"}
