@@ -90,7 +90,7 @@ def _raw_inputs(session: Session, batch, specs) -> tuple[list, list]:
     return factors, created
 
 
-def run(name: str, refine: bool = True) -> dict:
+def run(name: str, refine: bool = True, raw_budget_s: float | None = None) -> dict:
     graph = catalogue.load_graph(name)
     stream = list(graph_stream(graph))
     session = Session(name)
@@ -125,8 +125,11 @@ def run(name: str, refine: bool = True) -> dict:
         raw_factorization = f"QR (CHOLESKY threw at pose {raw_failed_at}; QR re-run alone, not in lockstep)"
         raw = RawLoop("QR")
         start = time.perf_counter()
-        for factors, created in raw_inputs:
+        for done, (factors, created) in enumerate(raw_inputs, start=1):
             raw.step(factors, created)
+            if raw_budget_s is not None and time.perf_counter() - start > raw_budget_s:
+                raw_factorization += f"; stopped after {done} of {len(raw_inputs)} poses (--raw-budget-s)"
+                break
         raw_s = time.perf_counter() - start
 
     key = lambda i: session.codec.pose(PoseKey("r", i))  # noqa: E731
@@ -181,10 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the result (a list if several datasets)")
     parser.add_argument("--http", action="store_true", help="also stream through a live `posegraphd serve`")
     parser.add_argument("--no-refine", action="store_true")
+    parser.add_argument("--raw-budget-s", type=float, help="stop raw's QR re-run after this long: raw_stream_s is "
+                        "then a lower bound for the whole stream and stream_ratio an upper bound")
     args = parser.parse_args(argv)
     rows = []
     for name in args.dataset:
-        row = run(name, refine=not args.no_refine)
+        row = run(name, refine=not args.no_refine, raw_budget_s=args.raw_budget_s)
         if args.http:
             from ingest_http import run_http  # beside this script (benchmarks/ is not a package)
 
