@@ -135,7 +135,9 @@ def run(name: str, refine: bool = True, raw_budget_s: float | None = None) -> di
     key = lambda i: session.codec.pose(PoseKey("r", i))  # noqa: E731
     reference = dataset_graph(graph, key)
     stream_error = reference.error(session.estimate())
-    raw_error = reference.error(raw.isam.calculateEstimate())
+    raw_estimate = raw.isam.calculateEstimate()
+    complete = all(raw_estimate.exists(key(i)) for i in graph.indices)
+    raw_error = reference.error(raw_estimate) if complete else None  # a budget-stopped raw run has no full estimate
     refine_s = 0.0
     if refine:
         start = time.perf_counter()
