@@ -186,18 +186,23 @@ class ReplayReport:
     factorization: str | None = None
 
 
+def graph_error(graph: PoseGraph, poses: dict[int, gtsam.Pose3]) -> float:
+    """The dataset graph's own (Gaussian) error at estimated ``poses`` (by graph index)."""
+    key = lambda i: gtsam.symbol("x", i)  # noqa: E731
+    values = gtsam.Values()
+    for i, pose in poses.items():
+        values.insert(key(i), pose)
+    return dataset_graph(graph, key).error(values)
+
+
 def score(graph: PoseGraph, poses: dict[int, gtsam.Pose3], ground_truth: dict[int, gtsam.Pose3] | None
           ) -> tuple[float, float, float | None]:
     """``(error, batch_lm_error, ate_rmse_m)`` of estimated ``poses`` (by graph index) on ``graph``."""
     from backend.evaluation import ate
     from backend.io.trajectory import Trajectory
 
-    key = lambda i: gtsam.symbol("x", i)  # noqa: E731
-    values = gtsam.Values()
-    for i, pose in poses.items():
-        values.insert(key(i), pose)
-    error = dataset_graph(graph, key).error(values)
-    lm_error = batch_lm(graph, key).error
+    error = graph_error(graph, poses)
+    lm_error = batch_lm(graph).error
     ate_rmse = None
     if ground_truth:
         common = [i for i in sorted(poses) if i in ground_truth]

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 
 from backend.io.graphs import PoseGraph
-from backend.replay import ReplayReport, graph_stream, score
+from backend.replay import ReplayReport, graph_error, graph_stream, score
 from frontends.client import PosegraphClient
 
 
@@ -43,7 +43,7 @@ def replay_over_http(graph: PoseGraph, server: str, token: str | None, session: 
         refine_s = time.perf_counter() - start
         poses = trajectory_poses(client.trajectory(session, robot=robot)["robots"][robot])
         info = client.session(session)
-    stream_error = score(graph, stream_poses, None)[0]
+    stream_error = graph_error(graph, stream_poses)
     error, lm_error, ate_rmse = score(graph, poses, ground_truth)
     report = ReplayReport(graph.name, len(graph), n_factors, stream_s, refine_s, error, stream_error, lm_error,
                           error / lm_error, ate_rmse, f"http {server}", info.get("factorization"))
