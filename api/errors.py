@@ -16,6 +16,7 @@ from starlette.responses import Response
 
 from backend import errors
 from backend.manager import HostUnavailableError
+from backend.validation import as_posegraph_error
 
 log = logging.getLogger(__name__)
 
@@ -30,9 +31,6 @@ STATUS_BY_ERROR: tuple[tuple[type[errors.PosegraphError], int], ...] = (
     (errors.InputError, 422),  # FormatError, UnknownKeyError, NotAnchoredError too
 )
 
-_FACTOR_TAGS = {"prior", "between", "loop_closure", "position", "imu"}
-_LOCATIONS = {"body", "query", "path", "header", "cookie"}
-
 
 class RequestTooLarge(errors.PosegraphError):
     code = "request_too_large"
@@ -44,6 +42,10 @@ class Unauthorized(errors.PosegraphError):
 
 class Forbidden(errors.PosegraphError):
     code = "forbidden"
+
+
+class InvalidJson(errors.InputError):
+    code = "invalid_json"
 
 
 def error_body(code: str, message: str, field: str | None = None) -> bytes:
@@ -69,50 +71,13 @@ def status_of(exc: errors.PosegraphError) -> int:
     return 422
 
 
-def field_path(loc: tuple | list) -> str | None:
-    """A pydantic error location as a field path: ``("body", "factors", 3, "prior", "pose", "Pose3In",
-    "q_wxyz")`` becomes ``factors[3].pose.q_wxyz`` (union-member labels dropped)."""
-    parts = list(loc)
-    if parts and parts[0] in _LOCATIONS:
-        parts = parts[1:]
-    out = ""
-    previous: object = None
-    for part in parts:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif isinstance(part, str):
-            is_tag = part in _FACTOR_TAGS and isinstance(previous, int)
-            is_label = part[:1].isupper() or "[" in part or "(" in part
-            if not (is_tag or is_label):
-                out += f".{part}" if out else part
-        previous = part
-    return out or None
-
-
 def _validation_problem(exc: RequestValidationError) -> tuple[str, str, str | None]:
     problems = exc.errors()
-    if not problems:
-        return "invalid_input", "the request is not valid", None
-    first = problems[0]
-    field = field_path(first.get("loc", ()))
-    cause = (first.get("ctx") or {}).get("error")
-    if isinstance(cause, errors.PosegraphError):
-        if cause.field:
-            inner = cause.field
-            if field is None:
-                field = inner
-            elif not (field == inner or field.endswith("." + inner)):
-                field = f"{field}.{inner}"
-        return cause.code, cause.message, field
-    message = str(first.get("msg", "invalid input"))
-    if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
-        field = f"{field}.type" if field else "type"
-    if first.get("type") == "json_invalid":
-        reason = (first.get("ctx") or {}).get("error", message)
+    if problems and problems[0].get("type") == "json_invalid":
+        reason = (problems[0].get("ctx") or {}).get("error", problems[0].get("msg"))
         return "invalid_json", f"the body is not valid JSON ({reason})", None
-    if field:
-        message = f"{field}: {message}"
-    return "invalid_input", message, field
+    error = as_posegraph_error(problems)
+    return error.code, error.message, error.field
 
 
 async def _posegraph_error(request: Request, exc: errors.PosegraphError) -> Response:

@@ -7,11 +7,13 @@ app logs authorised requests itself (logger ``api.access``) so that rejected one
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from functools import partial
 from typing import Any
 
 from fastapi import FastAPI
+from pydantic import TypeAdapter
 
 from api import errors
 from api.config import Settings, require_token_for_host
@@ -20,9 +22,11 @@ from api.metrics import Metrics
 from api.middleware import AccessMiddleware, AuthMiddleware, BodyLimitMiddleware
 from api.responses import ORJSONResponse
 from api.routes import api_router
+from api.schemas import FactorBatchCreate
 from backend.manager import SessionManager
 from backend.worker import HostConfig
 
+_BATCH_SCHEMA = TypeAdapter(FactorBatchCreate)
 log = logging.getLogger(__name__)
 
 DESCRIPTION = """
@@ -71,11 +75,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lambda: len(app.state.manager.names()) if hasattr(app.state, "manager") else 0)
     errors.install(app)
     app.include_router(api_router)
+    app.openapi = partial(_openapi_with_bodies, app.openapi)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes)
     app.add_middleware(AuthMiddleware, tokens=tokens, principal_key=PRINCIPAL_STATE_KEY)
     app.add_middleware(AccessMiddleware, metrics=app.state.metrics, principal_key=PRINCIPAL_STATE_KEY,
                        auth_enabled=bool(tokens))
     return app
+
+
+def _openapi_with_bodies(generate: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """FastAPI's document (``generate``, cached by FastAPI) plus the schemas of bodies that routes read
+    themselves (the factor batch, which the session host validates), which no signature names."""
+    schema = generate()
+    components = schema.setdefault("components", {}).setdefault("schemas", {})
+    if "FactorBatchCreate" not in components:
+        body = _BATCH_SCHEMA.json_schema(ref_template="#/components/schemas/{model}")
+        for name, definition in body.pop("$defs", {}).items():
+            components.setdefault(name, definition)
+        components["FactorBatchCreate"] = body
+    return schema
 
 
 def app_factory() -> FastAPI:

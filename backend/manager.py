@@ -10,9 +10,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import multiprocessing
+import os
 import time
 from collections.abc import AsyncIterator
 from dataclasses import asdict, dataclass, field
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 from backend import errors
@@ -23,6 +25,10 @@ from backend.worker import HostConfig, host_main
 log = logging.getLogger(__name__)
 
 DEFAULT_SESSION = "default"
+#: Operations whose replies are a few kB at most (a batch's results, one pose, counts), and the largest
+#: request sent without a thread: well under Linux's 64 KiB pipe buffer, so writing it never blocks the loop.
+_SMALL_REPLIES = frozenset({"apply", "retract", "pose", "info"})
+_INLINE_BYTES = 32 * 1024
 _CONTEXT = None
 
 
@@ -70,13 +76,48 @@ class SessionHandle:
         """A write in flight or the host refining: a round trip would wait."""
         return self.lock.locked() or bool(self.status[1])
 
+    async def roundtrip_inline(self, message: bytes) -> dict:
+        """Send a pickled request and await the reply on the event loop itself: the pipe's readability wakes
+        the loop directly, a thread hop less per write than :meth:`roundtrip` in an executor. For requests
+        that fit the pipe's buffer (so the send cannot block the loop) and whose replies are small."""
+        loop = asyncio.get_running_loop()
+        reply: asyncio.Future = loop.create_future()
+        fd = self.conn.fileno()
+
+        def readable() -> None:
+            loop.remove_reader(fd)
+            os.set_blocking(fd, True)  # uvloop made it non-blocking; recv must wait for the whole message
+            try:
+                reply.set_result(self.conn.recv())
+            except (EOFError, OSError) as exc:
+                reply.set_exception(self._unavailable(exc))
+
+        try:
+            self.conn.send_bytes(message)
+        except OSError as exc:
+            raise self._unavailable(exc) from None
+        loop.add_reader(fd, readable)
+        try:
+            return await asyncio.shield(reply)
+        except asyncio.CancelledError:
+            # The host answers regardless; that answer must be read now, or the next request would get it.
+            while not reply.done():
+                try:
+                    await asyncio.shield(reply)
+                except asyncio.CancelledError:
+                    continue
+            raise
+
+    def _unavailable(self, exc: BaseException) -> HostUnavailableError:
+        return HostUnavailableError(f"the host of session {self.name!r} stopped ({exc}); "
+                                    "it restarts from its log, retry the request")
+
     def roundtrip(self, message: dict) -> dict:
         try:
             self.conn.send(message)
             return self.conn.recv()
         except (EOFError, BrokenPipeError, ConnectionResetError, OSError) as exc:
-            raise HostUnavailableError(f"the host of session {self.name!r} stopped ({exc}); "
-                                       "it restarts from its log, retry the request") from None
+            raise self._unavailable(exc) from None
 
 
 def _raise(error: dict) -> None:
@@ -196,6 +237,10 @@ class SessionManager:
 
     async def _roundtrip(self, handle: SessionHandle, message: dict) -> dict:
         try:
+            if message["op"] in _SMALL_REPLIES:
+                data = ForkingPickler.dumps(message)
+                if len(data) <= _INLINE_BYTES:
+                    return await handle.roundtrip_inline(data)
             return await asyncio.get_running_loop().run_in_executor(None, handle.roundtrip, message)
         except HostUnavailableError:
             await self._restart(handle)

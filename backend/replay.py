@@ -15,16 +15,14 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from pydantic import TypeAdapter
 
 from backend.conventions import PoseKey, pose_to_t_q
-from backend.factors.specs import FactorSpec
 from backend.io.graphs import Edge, PoseGraph
+from backend.validation import parse_factors
 
 #: Standard deviation (rad, m) of the prior that anchors the first pose of a replayed graph.
 ANCHOR_SIGMA = 1e-4
 
-_FACTORS = TypeAdapter(list[FactorSpec])
 
 
 def wire_pose(pose: gtsam.Pose3) -> dict:
@@ -108,11 +106,6 @@ def _creator(k: int, edges: list[tuple[int, Edge]]) -> int | None:
         if fallback is None and other < k:
             fallback = n
     return fallback
-
-
-def parse_factors(batch: list[dict]) -> list:
-    """Validate a wire-format batch into factor specs (what the API does for a POST body)."""
-    return _FACTORS.validate_python(batch)
 
 
 def dataset_graph(graph: PoseGraph, key: Callable[[int], int]) -> gtsam.NonlinearFactorGraph:

@@ -40,6 +40,7 @@ from backend.factors.specs import (
     RobustKernel,
 )
 from backend.records import BatchResult, DecisionEvent, FactorRecord, FactorResult, Spec, Update
+from backend.validation import parse_factors
 from backend.verification import Candidate, Decision, Status, Verifier, closure_factor
 from backend.verification.robust import RobustKernelVerifier
 
@@ -478,8 +479,6 @@ class Session:
     @classmethod
     def from_state(cls, state: dict, verifier: Verifier | None = None) -> Session:
         """The session :meth:`export_state` described, with an identical iSAM2."""
-        from backend.replay import parse_factors
-
         session = cls(state["name"], SessionConfig(**state["config"]), verifier)
         session._factorization = state["factorization"]
         for robot in state["robots"]:

@@ -5,6 +5,11 @@ them), ``retract`` entries (a factor id) and ``checkpoint`` entries (the session
 re-seeding iSAM2, see :meth:`backend.session.Session.export_state`). Replaying the entries after the last
 checkpoint onto that checkpoint yields a bit-identical session, so a restart reaches the same estimate, and
 restart time is bounded by the distance to the last checkpoint, not by the map's age.
+
+A batch's commit (the fsync that makes it durable, 0.4-2.5 ms here) runs on the log's committer thread while
+the session applies the batch: sqlite releases the GIL for the whole commit, so the two overlap even though
+GTSAM holds the GIL. The batch is acknowledged only after both finished; a batch the session then refuses is
+deleted again (and if the process dies before that, replay refuses it the same way and skips it).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import json
 import pickle
 import re
 import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -57,6 +63,7 @@ class FactorLog:
                 "payload BLOB NOT NULL, wall_time REAL NOT NULL)")
         except sqlite3.Error as exc:
             raise StorageError(f"cannot open the factor log {path}: {exc}") from exc
+        self._commit_thread: _Committer | None = None
 
     # ------------------------------------------------------------------------------------------ meta
     def set_meta(self, **items: object) -> None:
@@ -70,6 +77,34 @@ class FactorLog:
     # --------------------------------------------------------------------------------------- appends
     def append_batch(self, factors: list[dict]) -> int:
         return self._append("batch", orjson.dumps(factors))  # ~10x faster than json on IMU sample arrays
+
+    def begin_batch(self, factors: list[dict]) -> PendingCommit:
+        """Insert a batch and start committing it in the background; :meth:`PendingCommit.wait` returns its
+        sequence number once it is durable. Nothing else may touch the log until then."""
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                seq = int(self._db.execute("INSERT INTO log (kind, payload, wall_time) VALUES (?, ?, ?)",
+                                           ("batch", orjson.dumps(factors), time.time())).lastrowid)
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        except sqlite3.Error as exc:
+            raise StorageError(f"could not write to the factor log {self.path}: {exc}") from exc
+        return self._committer().commit(seq)
+
+    def delete(self, seq: int) -> None:
+        """Remove an entry the session refused after it was committed."""
+        try:
+            with self._transaction():
+                self._db.execute("DELETE FROM log WHERE seq = ?", (seq,))
+        except sqlite3.Error as exc:
+            raise StorageError(f"could not delete entry {seq} from the factor log {self.path}: {exc}") from exc
+
+    def _committer(self) -> _Committer:
+        if self._commit_thread is None:
+            self._commit_thread = _Committer(self)
+        return self._commit_thread
 
     def append_retract(self, factor_id: str) -> int:
         return self._append("retract", factor_id.encode())
@@ -120,7 +155,73 @@ class FactorLog:
         return int(self._db.execute("SELECT COUNT(*) FROM log WHERE kind = ?", (kind,)).fetchone()[0])
 
     def close(self) -> None:
+        if self._commit_thread is not None:
+            self._commit_thread.stop()
         self._db.close()
+
+
+class PendingCommit:
+    """A batch whose commit is under way on the committer thread."""
+
+    def __init__(self, log: FactorLog, seq: int) -> None:
+        self.log = log
+        self.seq = seq
+        self.started = threading.Event()
+        self.done = threading.Event()
+        self.error: sqlite3.Error | None = None
+
+    def wait(self) -> int:
+        """The entry's sequence number once it is durable; :class:`StorageError` if the commit failed."""
+        self.done.wait()
+        if self.error is not None:
+            raise StorageError(f"could not commit to the factor log {self.log.path}: {self.error}")
+        return self.seq
+
+
+class _Committer:
+    """One daemon thread per log that runs COMMIT on request."""
+
+    def __init__(self, log: FactorLog) -> None:
+        self.log = log
+        self._jobs: list[PendingCommit | None] = []
+        self._ready = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name=f"commit-{log.path.name}", daemon=True)
+        self._thread.start()
+
+    def commit(self, seq: int) -> PendingCommit:
+        job = PendingCommit(self.log, seq)
+        with self._ready:
+            self._jobs.append(job)
+            self._ready.notify()
+        # Waiting until the thread is inside sqlite (GIL released) is what makes the overlap real: once the
+        # caller enters a GTSAM call, a thread that has not started yet could not start until it returned.
+        job.started.wait()
+        return job
+
+    def _run(self) -> None:
+        while True:
+            with self._ready:
+                while not self._jobs:
+                    self._ready.wait()
+                job = self._jobs.pop(0)
+            if job is None:
+                return
+            job.started.set()
+            try:
+                self.log._db.execute("COMMIT")
+            except sqlite3.Error as exc:
+                job.error = exc
+                try:
+                    self.log._db.execute("ROLLBACK")
+                except sqlite3.Error:
+                    pass
+            job.done.set()
+
+    def stop(self) -> None:
+        with self._ready:
+            self._jobs.append(None)
+            self._ready.notify()
+        self._thread.join(timeout=10)
 
 
 class _Transaction:

@@ -21,9 +21,9 @@ from pydantic import ValidationError
 
 from backend.conventions import PoseKey, pose_to_t_q
 from backend.errors import InputError, PosegraphError, StorageError
-from backend.replay import parse_factors
 from backend.session import BatchResult, Session, SessionConfig
 from backend.storage import FactorLog, session_log_path
+from backend.validation import as_posegraph_error, parse_factors
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +41,7 @@ def error_payload(exc: BaseException) -> dict:
     if isinstance(exc, PosegraphError):
         return {"type": type(exc).__name__, "code": exc.code, "message": exc.message, "field": exc.field}
     if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        field = ".".join(str(p) for p in first.get("loc", ()))
-        return {"type": "InputError", "code": "invalid_input", "message": first.get("msg", str(exc)), "field": field}
+        return error_payload(as_posegraph_error(exc.errors()))
     return {"type": "InternalError", "code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
             "field": None, "traceback": traceback.format_exc()}
 
@@ -99,13 +97,29 @@ class SessionHost:
     # ------------------------------------------------------------------------------------- handlers
     def apply(self, factors: list[dict]) -> dict:
         specs = parse_factors(factors)
-        result = self.session.apply(specs)
-        if self.log is not None and any(not f.duplicate for f in result.factors):
-            self._durably(lambda: self.log.append_batch(factors))
+        if self.log is None:
+            return self._batch_payload(self.session.apply(specs))
+        pending = self.log.begin_batch(factors)  # the commit overlaps the update (see backend.storage)
+        try:
+            result = self.session.apply(specs)
+        except BaseException:
+            self._drop(pending)
+            raise
+        self._durably(pending.wait)
+        if all(f.duplicate for f in result.factors):
+            self._drop(pending)  # a retry of logged factors: the log has them already
+        else:
             self.batches_since_checkpoint += 1
             if self.batches_since_checkpoint >= self.host.checkpoint_every:
                 self._checkpoint()
         return self._batch_payload(result)
+
+    def _drop(self, pending) -> None:
+        """Take back a committed batch the session refused (or that only repeated logged factors)."""
+        try:
+            self.log.delete(pending.wait())
+        except StorageError as exc:  # replay refuses it again, so a leftover entry is harmless
+            log.warning("session %s: %s", self.name, exc)
 
     def retract(self, factor_id: str) -> dict:
         result = self.session.retract(factor_id)

@@ -27,8 +27,9 @@ from report import markdown_table  # beside this script (benchmarks/ is not a pa
 
 from backend import catalogue
 from backend.conventions import PoseKey
-from backend.replay import batch_lm, dataset_graph, graph_stream, parse_factors
+from backend.replay import batch_lm, dataset_graph, graph_stream
 from backend.session import Session
+from backend.validation import parse_factors
 from backend.verification.robust import DEFAULT_PARAMETERS
 
 

@@ -23,8 +23,9 @@ import gtsam
 import numpy as np
 
 from backend.conventions import PoseKey
-from backend.replay import parse_factors, wire_pose
+from backend.replay import wire_pose
 from backend.session import Session
+from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
 
 DATA = Path(gtsam.__file__).parent / "Data"

@@ -29,8 +29,9 @@ from backend import catalogue
 from backend.conventions import PoseKey
 from backend.evaluation import ate
 from backend.io.trajectory import Trajectory
-from backend.replay import batch_lm, graph_stream, parse_factors
+from backend.replay import batch_lm, graph_stream
 from backend.session import Session
+from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
 
 SWEEP_FRACTIONS = (0.1, 0.5, 1.0, 5.0)

@@ -25,7 +25,7 @@ import numpy as np
 
 from backend.conventions import pose_to_t_q
 from backend.errors import InputError, PosegraphError
-from frontends.client import BatchResult, PosegraphClient, Pose
+from frontends.client import BatchResult, Pose, PosegraphClient
 from frontends.replay_http import trajectory_poses
 
 ENTRY_POINT_GROUP = "posegraphd.frontends"

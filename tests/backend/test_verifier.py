@@ -12,8 +12,9 @@ import pytest
 
 from backend.conventions import PoseKey
 from backend.io.graphs import Edge, PoseGraph
-from backend.replay import parse_factors, wire_pose
+from backend.replay import wire_pose
 from backend.session import Session
+from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier, between_jacobians
 from backend.verification.geometry import PathCovariance
 

@@ -1,0 +1,77 @@
+"""The session host's durable path: the log holds exactly the acknowledged batches, whatever the session said."""
+
+from __future__ import annotations
+
+import pytest
+
+from backend.errors import PosegraphError
+from backend.session import SessionConfig
+from backend.storage import FactorLog, session_log_path
+from backend.worker import HostConfig, SessionHost
+
+IDENTITY = {"t": [0.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]}
+STEP = {"t": [1.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]}
+
+
+def prior(key: str, fid: str) -> dict:
+    return {"type": "prior", "key": key, "pose": IDENTITY, "sigmas": [0.01] * 6, "id": fid}
+
+
+def between(a: str, b: str, fid: str) -> dict:
+    return {"type": "between", "from": a, "to": b, "measured": STEP, "sigmas": [0.1] * 6, "id": fid}
+
+
+def logged_batches(tmp_path) -> list[list[dict]]:
+    log = FactorLog(session_log_path(tmp_path, "s"))
+    try:
+        return [entry.payload for entry in log.replay_plan()[1] if entry.kind == "batch"]
+    finally:
+        log.close()
+
+
+@pytest.fixture
+def host(tmp_path):
+    h = SessionHost("s", tmp_path, SessionConfig(), HostConfig(idle_refine_s=0, checkpoint_every=1000))
+    yield h
+    h.close()
+
+
+def test_acknowledged_batches_are_logged_in_order(host, tmp_path) -> None:
+    host.apply([prior("r/0", "p")])
+    host.apply([between("r/0", "r/1", "b1")])
+    host.apply([between("r/1", "r/2", "b2")])
+    assert [[f["id"] for f in batch] for batch in logged_batches(tmp_path)] == [["p"], ["b1"], ["b2"]]
+
+
+def test_a_refused_batch_leaves_no_entry(host, tmp_path) -> None:
+    host.apply([prior("r/0", "p")])
+    with pytest.raises(PosegraphError):  # both ends unknown: nothing to initialise from
+        host.apply([between("r/5", "r/6", "orphan")])
+    with pytest.raises(PosegraphError):  # same id, other content
+        host.apply([between("r/0", "r/1", "p")])
+    host.apply([between("r/0", "r/1", "b1")])
+    assert [[f["id"] for f in batch] for batch in logged_batches(tmp_path)] == [["p"], ["b1"]]
+
+
+def test_a_retried_batch_is_logged_once(host, tmp_path) -> None:
+    host.apply([prior("r/0", "p")])
+    host.apply([between("r/0", "r/1", "b1")])
+    again = host.apply([between("r/0", "r/1", "b1")])
+    assert [f["duplicate"] for f in again["factors"]] == [True]
+    assert len(logged_batches(tmp_path)) == 2
+
+
+def test_restart_replays_exactly_what_was_acknowledged(host, tmp_path) -> None:
+    host.apply([prior("r/0", "p")])
+    for i in range(1, 6):
+        host.apply([between(f"r/{i - 1}", f"r/{i}", f"b{i}")])
+    with pytest.raises(PosegraphError):
+        host.apply([between("r/9", "r/10", "orphan")])
+    expected = host.session.trajectory_arrays()["r"][1].copy()
+    host.close()
+    again = SessionHost("s", tmp_path, None, HostConfig(idle_refine_s=0))
+    try:
+        assert again.session.num_poses == 6
+        assert (again.session.trajectory_arrays()["r"][1] == expected).all()
+    finally:
+        again.close()
