@@ -5,34 +5,34 @@ from __future__ import annotations
 import threading
 import time
 
-import httpx
 import pytest
+import urllib3
+from urllib3.exceptions import NewConnectionError, ReadTimeoutError
 
 from frontends.client import ClientError, FactorBatcher, PosegraphClient
 from tests.api.helpers import between, square_loop
 
 
-class Flaky(httpx.BaseTransport):
+class Flaky(urllib3.HTTPConnectionPool):
     """Forwards to the server, but fails the chosen attempts: ``"lost"`` (the request reaches the server,
     the reply is lost: a read timeout), ``"refused"`` (it never reaches it) or an HTTP status."""
 
-    def __init__(self, failures: list[str | int]) -> None:
-        self.inner = httpx.HTTPTransport()
+    def __init__(self, url: str, failures: list[str | int]) -> None:
+        parsed = urllib3.util.parse_url(url)
+        super().__init__(parsed.host, parsed.port, retries=False)
         self.failures = list(failures)
         self.attempts = 0
 
-    def handle_request(self, request: httpx.Request) -> httpx.Response:
+    def urlopen(self, method, url, *args, **kwargs):
         self.attempts += 1
         failure = self.failures.pop(0) if self.failures else None
         if failure == "refused":
-            raise httpx.ConnectError("connection refused", request=request)
+            raise NewConnectionError(None, "connection refused")
         if isinstance(failure, int):
-            return httpx.Response(failure, headers={"retry-after": "0"}, request=request)
-        response = self.inner.handle_request(request)
+            return urllib3.HTTPResponse(body=b"", status=failure, headers={"retry-after": "0"})
+        response = super().urlopen(method, url, *args, **kwargs)
         if failure == "lost":
-            response.read()
-            response.close()
-            raise httpx.ReadTimeout("timed out", request=request)
+            raise ReadTimeoutError(self, url, "timed out")
         return response
 
 
@@ -85,8 +85,8 @@ def test_factors_and_estimates(api):
 
 
 def test_retry_after_a_lost_reply_applies_once(live_server):
-    flaky = Flaky(["lost"])
-    with PosegraphClient(live_server.url, timeout=10.0, backoff_s=0.01, transport=flaky) as client:
+    flaky = Flaky(live_server.url, ["lost"])
+    with PosegraphClient(live_server.url, timeout=10.0, backoff_s=0.01, pool=flaky) as client:
         assert client.create_session("c-lost")["name"] == "c-lost"  # the retry's 409 is its own doing
         assert flaky.attempts == 3  # lost create, its retry (409), GET the session
         flaky.attempts, flaky.failures = 0, ["lost", "lost"]
@@ -100,8 +100,8 @@ def test_retry_after_a_lost_reply_applies_once(live_server):
 
 
 def test_retries_on_503_and_refused_but_not_on_4xx(live_server):
-    flaky = Flaky([503, "refused", 502])
-    with PosegraphClient(live_server.url, backoff_s=0.01, transport=flaky) as client:
+    flaky = Flaky(live_server.url, [503, "refused", 502])
+    with PosegraphClient(live_server.url, backoff_s=0.01, pool=flaky) as client:
         assert client.health()["status"] == "ok" and flaky.attempts == 4
         flaky.attempts = 0
         with pytest.raises(ClientError) as error:
