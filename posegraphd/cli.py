@@ -65,17 +65,27 @@ def serve(
 
 @app.command()
 def replay(
-    graph: Annotated[str, typer.Argument(help="A catalogue name (see `posegraphd datasets`) or a g2o/TORO file.")],
+    graph: Annotated[str, typer.Argument(help="A catalogue name (see `posegraphd datasets`), a g2o/TORO file, or "
+                                         "a CARMEN laser log (.clf, .clf.bz2) for the laser front-end.")],
     server: Annotated[str | None, typer.Option(help="Stream through a running service at this URL.")] = None,
     token: Annotated[str | None, typer.Option(help="Bearer token for --server.")] = None,
     session: Annotated[str | None, typer.Option(help="Session to stream into (default: the graph's name).")] = None,
     robot: Annotated[str, typer.Option(help="Robot name for the graph's poses.")] = "r",
-    out: Annotated[Path, typer.Option(help="Folder for trajectory.tum, trajectory.g2o, summary.json.")]
+    out: Annotated[Path, typer.Option(help="Folder for trajectory.tum, trajectory.g2o (map.png for a laser "
+                                        "log), summary.json.")]
     = Path("out/replay"),
     refine: Annotated[bool, typer.Option(help="Batch-refine after streaming.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Stream a recorded pose graph one pose at a time, then write the optimised trajectory and a summary."""
+    """Stream a recorded pose graph one pose at a time, then write the optimised trajectory and a summary.
+
+    A CARMEN log instead runs the laser front-end (scan matching, loop closures) into the service given by
+    --server, or into one started here in memory, and also writes the occupancy map as map.png."""
+    from frontends.laser.replay import is_carmen_log
+
+    if is_carmen_log(graph):
+        _replay_laser_log(Path(graph), server, token, session, robot, out, refine)
+        return
     from tqdm import tqdm
 
     from backend import catalogue
@@ -99,6 +109,29 @@ def replay(
                                              refine, bar.update, truth)
     _write_replay(out, pose_graph, poses, report)
     typer.echo(json.dumps(asdict(report), indent=2))
+
+
+def _replay_laser_log(log_path: Path, server: str | None, token: str | None, session: str | None, robot: str,
+                      out: Path, refine: bool) -> None:
+    """``replay LOG.clf``: the laser front-end through ``server``, or through a loopback one started here."""
+    from contextlib import ExitStack
+    from tempfile import TemporaryDirectory
+
+    from frontends.client import PosegraphClient
+    from frontends.laser.replay import replay_log
+
+    name = session or log_path.name.split(".")[0]
+    with ExitStack() as stack:
+        if server is None:
+            from posegraphd.launcher import running_server
+
+            data_dir = Path(stack.enter_context(TemporaryDirectory()))
+            server = stack.enter_context(running_server(data_dir, "--in-memory", "--idle-refine-s", "0")).url
+        client = stack.enter_context(PosegraphClient(server, token=token, timeout=120.0))
+        result = replay_log(log_path, client, name, robot, out=out, refine=refine)
+    summary = {**asdict(result.report), "refine_s": result.refine_s, "map_png": str(result.map_png)}
+    summary["extra"] = {k: v for k, v in summary["extra"].items() if k != "config"}
+    typer.echo(json.dumps(summary, indent=2))
 
 
 def _write_replay(out: Path, pose_graph, poses: dict, report) -> None:
