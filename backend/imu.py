@@ -100,10 +100,18 @@ def resample(samples: np.ndarray, t0: float, t1: float, p: ImuParams,
     inside = t[(t > t0 + STAMP_TOLERANCE) & (t < t1 - STAMP_TOLERANCE)]
     knots = np.concatenate(([t0], inside, [t1]))
     mid = 0.5 * (knots[:-1] + knots[1:])
-    # np.interp holds the end values outside [t[0], t[-1]]: the documented constant extrapolation.
-    acc_mid = np.column_stack([np.interp(mid, t, acc[:, i]) for i in range(3)])
-    gyro_mid = np.column_stack([np.interp(mid, t, gyro[:, i]) for i in range(3)])
-    return acc_mid, gyro_mid, np.diff(knots)
+    values = _interpolate(mid, t, samples[:, 1:7])
+    return values[:, :3], values[:, 3:], np.diff(knots)
+
+
+def _interpolate(x: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Rows of ``values`` (sampled at increasing ``t``) linearly interpolated at ``x``, held constant outside
+    ``[t[0], t[-1]]`` (the documented extrapolation): ``np.interp`` on all columns at once, one search."""
+    if len(t) == 1:
+        return np.repeat(values, len(x), axis=0)
+    j = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+    w = np.clip((x - t[j]) / (t[j + 1] - t[j]), 0.0, 1.0)[:, None]
+    return values[j] * (1.0 - w) + values[j + 1] * w
 
 
 def preintegrate(p: ImuParams, acc: np.ndarray, gyro: np.ndarray,

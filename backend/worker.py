@@ -148,7 +148,7 @@ class SessionHost:
         return {
             "batch": result.batch,
             "version": self.session.version,
-            "factors": [asdict(f) for f in result.factors],
+            "factors": [f.as_dict() for f in result.factors],
             "latest": {robot: pose_payload(key, pose, self.session.stamp(key))
                        for robot, (key, pose) in result.latest.items()},
             "created": [str(k) for k in result.created],

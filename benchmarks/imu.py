@@ -20,8 +20,8 @@
   preintegration's own predicted 1-σ position error beside it.
 
 Keyframes are batched ``--keyframes-per-post`` to a POST (idle refinement off); ``stream_s`` is the wall time
-of all POSTs, ``samples_per_s`` the raw samples divided by it (ingest, validation, preintegration and the iSAM2
-updates included). Figures are of the iSAM2 estimate after a final ``refine`` (batch LM); the estimate before
+of all POSTs (the median over ``--repeat`` identical streams, each into a fresh server), ``samples_per_s`` the raw
+samples divided by it (ingest, validation, preintegration and the iSAM2 updates included). Figures are of the iSAM2 estimate after a final ``refine`` (batch LM); the estimate before
 it is reported as ``*_isam2``.
 """
 
@@ -266,14 +266,20 @@ def stream_http(keyframes: list[list[dict]], first_post: int, per_post: int) -> 
                                 "factorization": info.get("factorization")}
 
 
-def run(dataset: str, per_post: int, seed: int, noise_scale: float = 1.0) -> dict:
+def run(dataset: str, per_post: int, seed: int, noise_scale: float = 1.0, repeat: int = 3) -> dict:
     setup = kitti_setup() if dataset == "kitti" else euroc_setup(seed, noise_scale=noise_scale)
     score = score_kitti if dataset == "kitti" else score_euroc
     incremental, final, timing = stream_http(setup["keyframes"], setup["first_post"], per_post)
+    # A stream lasts well under a second, so one run is at the mercy of whatever else the machine does: the
+    # figure is the median over `repeat` identical streams into fresh servers (all of them are reported).
+    streams_s = [timing["stream_s"]]
+    for _ in range(repeat - 1):
+        streams_s.append(stream_http(setup["keyframes"], setup["first_post"], per_post)[2]["stream_s"])
+    stream_s = float(np.median(streams_s))
     row = {"dataset": dataset, "keyframes": len(setup["keyframes"]), "imu_samples": setup["imu_samples"]}
     row.update(score(setup, final))
-    row.update({"stream_s": round(timing["stream_s"], 3),
-                "samples_per_s": round(setup["imu_samples"] / timing["stream_s"], 1), "through_http": True})
+    row.update({"stream_s": round(stream_s, 3), "samples_per_s": round(setup["imu_samples"] / stream_s, 1),
+                "through_http": True, "streams_s": [round(x, 3) for x in streams_s]})
     row.update({f"{k}_isam2": v for k, v in score(setup, incremental).items() if v is not None})
     row.update({"posts": timing["posts"], "keyframes_per_post": per_post,
                 "post_p50_ms": round(timing["post_p50_ms"], 2),
@@ -291,11 +297,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--keyframes-per-post", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0, help="euroc: seed of the position-fix noise")
+    parser.add_argument("--repeat", type=int, default=3, help="streams timed; samples_per_s uses their median")
     parser.add_argument("--noise-scale", type=float, default=EUROC_NOISE_SCALE,
                         help="euroc: multiply sensor.yaml's noise densities and random walks by this")
     args = parser.parse_args(argv)
-    row = run(args.dataset, args.keyframes_per_post, args.seed, args.noise_scale)
-    row["noise_scale"] = args.noise_scale
+    row = run(args.dataset, args.keyframes_per_post, args.seed, args.noise_scale, args.repeat)
+    if args.dataset == "euroc":
+        row["noise_scale"] = args.noise_scale
     text = json.dumps(row, indent=2)
     sys.stdout.write(text + "\n")
     if args.json is not None:

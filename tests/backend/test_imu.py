@@ -232,3 +232,15 @@ def test_checkpoint_restore_is_bit_identical_and_continues_identically():
         s.apply([imu_factor(4, 5, 0.8, 1.0)])
     assert state(restored) == state(live)
     assert [r.index for r in restored.records] == [r.index for r in live.records]
+
+
+def test_interpolation_matches_numpy_interp_with_constant_ends() -> None:
+    from backend.imu import _interpolate
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 7, 40):
+        t = np.cumsum(rng.uniform(0.001, 0.01, size=n))
+        values = rng.normal(size=(n, 6))
+        x = np.sort(rng.uniform(t[0] - 0.02, t[-1] + 0.02, size=25))
+        expected = np.column_stack([np.interp(x, t, values[:, i]) for i in range(6)])
+        np.testing.assert_allclose(_interpolate(x, t, values), expected, rtol=0, atol=1e-12)

@@ -75,3 +75,12 @@ def test_restart_replays_exactly_what_was_acknowledged(host, tmp_path) -> None:
         assert (again.session.trajectory_arrays()["r"][1] == expected).all()
     finally:
         again.close()
+
+
+def test_factor_result_dict_has_every_field() -> None:
+    from dataclasses import asdict
+
+    from backend.records import FactorResult
+
+    result = FactorResult(3, "x", "loop_closure", "pending", "waiting for support", True)
+    assert result.as_dict() == asdict(result)
