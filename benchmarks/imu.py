@@ -14,15 +14,15 @@
 - ``euroc``: V1_01 (200 Hz IMU, Vicon ground truth): keyframes at 5 Hz on ground-truth stamps, the first one
   anchored by a prior from the ground truth (σ 1 cm, 1°) and a velocity prior from ground-truth differences
   (σ 0.1 m/s), 1 Hz position fixes from the ground truth with 5 cm Gaussian noise (seeded), noise densities
-  and random walks from ``sensor.yaml`` times ``--noise-scale`` (default 2, see ``EUROC_NOISE_SCALE``). Scored without alignment (the prior fixes the frame): ATE (RMSE) and mean orientation
-  error at every keyframe. Also the IMU-only dead-reckoning drift over 1, 2, 5 s windows started every 5 s from
+  and random walks from ``sensor.yaml`` times ``--noise-scale`` (default 2, see ``EUROC_NOISE_SCALE``).
+  Scored without alignment (the prior fixes the frame): ATE (RMSE) and mean orientation error at every keyframe. Also the IMU-only dead-reckoning drift over 1, 2, 5 s windows started every 5 s from
   ground-truth pose and velocity (bias: the smoother's estimate at the window start), with the
   preintegration's own predicted 1-σ position error beside it.
 
 Keyframes are batched ``--keyframes-per-post`` to a POST (idle refinement off); ``stream_s`` is the wall time
 of all POSTs (the median over ``--repeat`` identical streams, each into a fresh server), ``samples_per_s`` the raw
-samples divided by it (ingest, validation, preintegration and the iSAM2 updates included). Figures are of the iSAM2 estimate after a final ``refine`` (batch LM); the estimate before
-it is reported as ``*_isam2``.
+samples divided by it (ingest, validation, preintegration and the iSAM2 updates included). Figures are of the
+iSAM2 estimate after a final ``refine`` (batch LM); the estimate before it is reported as ``*_isam2``.
 """
 
 from __future__ import annotations
