@@ -16,8 +16,9 @@
   (σ 0.1 m/s), 1 Hz position fixes from the ground truth with 5 cm Gaussian noise (seeded), noise densities
   and random walks from ``sensor.yaml`` times ``--noise-scale`` (default 2, see ``EUROC_NOISE_SCALE``).
   Scored without alignment (the prior fixes the frame): ATE (RMSE) and mean orientation error at every keyframe.
-  Also the IMU-only dead-reckoning drift over 1, 2, 5 s windows started every 5 s from ground-truth pose and velocity (bias: the smoother's estimate at the window start), with the
-  preintegration's own predicted 1-σ position error beside it.
+  Also the IMU-only dead-reckoning drift over 1, 2, 5 s windows started every 5 s from ground-truth pose and
+  velocity (bias: the smoother's estimate at the window start), with the preintegration's own predicted 1-σ
+  position error beside it.
 
 Keyframes are batched ``--keyframes-per-post`` to a POST (idle refinement off); ``stream_s`` is the wall time
 of all POSTs (the median over ``--repeat`` identical streams, each into a fresh server), ``samples_per_s`` the raw
