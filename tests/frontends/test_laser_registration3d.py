@@ -64,3 +64,35 @@ def test_bad_inputs_raise_front_end_errors(tmp_path) -> None:
         register_clouds(np.ones((20, 3)), np.ones((20, 3)), np.eye(3))
     with pytest.raises(FrontEndError, match="not a file"):
         read_cloud(tmp_path / "missing.ply")
+
+
+def test_cloud_frontend_posts_the_registration_through_a_live_server(shared_datasets, tmp_path) -> None:
+    from frontends.base import ServiceLink, load_frontend
+    from frontends.client import PosegraphClient
+    from posegraphd.launcher import running_server
+
+    folder = shared_datasets / "lidar3d"
+    clouds = tmp_path / "clouds"
+    clouds.mkdir()
+    (clouds / "000.ply").symlink_to(folder / "target.ply")
+    (clouds / "001.ply").symlink_to(folder / "source.ply")
+    T_ref = np.loadtxt(folder / "T_target_source.txt")
+    frontend = load_frontend("lidar3d")()
+    with running_server(tmp_path / "data", "--in-memory", "--idle-refine-s", "0") as server, \
+            PosegraphClient(server.url) as client:
+        client.create_session("clouds")
+        link = ServiceLink(client, "clouds")
+        report = frontend.run(clouds, link, "lidar")
+        poses = link.trajectory("lidar")
+        _, covariance = link.pose("lidar", 1)
+    assert report.keyframes == 2 and sorted(poses) == [0, 1]
+    trans, rot = _errors(T_ref, poses[0].between(poses[1]).matrix())
+    assert trans < 0.05 and rot < 0.5, (trans, rot)
+    assert np.all(np.linalg.eigvalsh(covariance) > 0)
+
+
+def test_cloud_frontend_needs_two_clouds(tmp_path) -> None:
+    from frontends.laser.clouds import cloud_files
+
+    with pytest.raises(FrontEndError, match="at least two"):
+        cloud_files(tmp_path)
