@@ -30,7 +30,7 @@ class Server:
         command = [sys.executable, "-m", "posegraphd", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                    "--data-dir", str(data_dir), "--log-level", "warning", *extra]
         self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_die_with_parent)
         self.started_s = self._wait_ready()
 
     def _wait_ready(self, timeout_s: float = 60.0) -> float:
@@ -66,6 +66,16 @@ class Server:
                 self.process.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 self.kill()
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL it when the process that started it dies, however that happens (a
+    killed test run must not leave servers behind; their session hosts follow when the server's pipes close)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def _children(pid: int) -> list[int]:
