@@ -272,8 +272,11 @@ class _HostLoop:
         self.publish(0)
         self.conn.send({"ok": True, "value": self.host.info()})
         while True:
-            request = self.pending or self._next_request()
-            self.pending = None
+            # Taken before idle work runs: a write that interrupts a refinement is parked in ``pending`` by
+            # _interrupted and must survive until the next turn (clearing it after _next_request lost it).
+            request, self.pending = self.pending, None
+            if request is None:
+                request = self._next_request()
             if request is None:
                 continue
             if request.get("op") == "stop":

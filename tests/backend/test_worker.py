@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from backend.errors import PosegraphError
@@ -84,3 +86,42 @@ def test_factor_result_dict_has_every_field() -> None:
 
     result = FactorResult(3, "x", "loop_closure", "pending", "waiting for support", True)
     assert result.as_dict() == asdict(result)
+
+
+def test_a_write_that_interrupts_an_idle_refinement_is_served(tmp_path) -> None:
+    """The write _interrupted parks while a refinement runs must be answered, not dropped."""
+    import multiprocessing
+    import threading
+
+    from backend.worker import _HostLoop
+
+    host = SessionHost("s", None, SessionConfig(), HostConfig(idle_refine_s=0.01, durable=False))
+    host.apply([prior("r/0", "p")])
+    host.apply([between("r/0", "r/1", "b1")])
+    ours, theirs = multiprocessing.Pipe()
+    loop = _HostLoop(host, theirs, None)
+    refinements = []
+
+    def refine_until_a_request_arrives(should_stop) -> None:
+        refinements.append(1)
+        deadline = time.monotonic() + 10
+        while not should_stop():  # what RefineJob.run does between iterations
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        host.refined_version = host.session.version  # nothing more to refine
+
+    host.idle = refine_until_a_request_arrives
+    thread = threading.Thread(target=loop.run, daemon=True)
+    thread.start()
+    assert ours.recv()["ok"]  # ready
+    deadline = time.monotonic() + 10
+    while not refinements:
+        assert time.monotonic() < deadline, "the idle refinement never started"
+        time.sleep(0.001)
+    ours.send({"op": "apply", "args": {"factors": [between("r/1", "r/2", "b2")]}})
+    assert ours.poll(10), "the write that interrupted the refinement was never answered"
+    reply = ours.recv()
+    assert reply["ok"] and reply["value"]["latest"]["r"]["key"] == "r/2"
+    ours.send({"op": "stop"})
+    thread.join(timeout=10)
+    assert not thread.is_alive()
