@@ -75,12 +75,10 @@ class FactorLog:
         return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
 
     # --------------------------------------------------------------------------------------- appends
-    def append_batch(self, factors: list[dict]) -> int:
-        return self._append("batch", orjson.dumps(factors))  # ~10x faster than json on IMU sample arrays
-
     def begin_batch(self, factors: list[dict]) -> PendingCommit:
         """Insert a batch and start committing it in the background; :meth:`PendingCommit.wait` returns its
-        sequence number once it is durable. Nothing else may touch the log until then."""
+        sequence number once it is durable. Nothing else may touch the log until then. (orjson: ~10x faster
+        than json on IMU sample arrays.)"""
         try:
             self._db.execute("BEGIN IMMEDIATE")
             try:
