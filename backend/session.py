@@ -205,9 +205,11 @@ class Session:
         plan = BatchPlan(self, specs)
         plan.validate()
         batch = self._batches + 1
-        if not plan.new_records:
+        if not plan.new_records:  # a retry: answer as the first attempt was answered, with today's poses
             self._batches = batch
-            return BatchResult(batch, plan.results(), {}, [], time.perf_counter() - start)
+            robots = dict.fromkeys(PoseKey.parse(k).robot for spec in specs for k in spec.keys())
+            latest = {robot: self.latest_pose(robot) for robot in robots if robot in self._robots}
+            return BatchResult(batch, plan.results(), latest, [], time.perf_counter() - start)
         decisions = self._decide(plan)
         update = plan.build(batch, decisions)
         self._run_update(update, what=f"batch {batch}")

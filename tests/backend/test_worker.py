@@ -57,9 +57,10 @@ def test_a_refused_batch_leaves_no_entry(host, tmp_path) -> None:
 
 def test_a_retried_batch_is_logged_once(host, tmp_path) -> None:
     host.apply([prior("r/0", "p")])
-    host.apply([between("r/0", "r/1", "b1")])
+    first = host.apply([between("r/0", "r/1", "b1")])
     again = host.apply([between("r/0", "r/1", "b1")])
     assert [f["duplicate"] for f in again["factors"]] == [True]
+    assert again["latest"] == first["latest"]  # the client retrying a lost reply gets the same answer
     assert len(logged_batches(tmp_path)) == 2
 
 
