@@ -33,7 +33,7 @@ import urllib3
 from urllib3.exceptions import NewConnectionError, ProtocolError
 from urllib3.exceptions import TimeoutError as _Timeout
 
-from backend.errors import PosegraphError
+from backend.errors import InputError, PosegraphError
 
 log = logging.getLogger(__name__)
 
@@ -323,7 +323,7 @@ class FactorBatcher:
 
     def __init__(self, client: PosegraphClient, session: str, max_factors: int = 500) -> None:
         if max_factors < 1:
-            raise ValueError(f"max_factors must be >= 1, got {max_factors}")
+            raise InputError(f"max_factors must be >= 1, got {max_factors}", field="max_factors")
         self.client = client
         self.session = session
         self.max_factors = max_factors
