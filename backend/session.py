@@ -168,6 +168,7 @@ class Session:
         self._qr_until_checkpoint = False
         self._arrays: tuple[int, dict] | None = None
         self._estimate: gtsam.Values | None = None
+        self._error_cache: tuple[gtsam.Values, float] | None = None  # (the estimate it was computed on, error)
         self.version = 0  # bumps on every change of the estimate
 
     # ------------------------------------------------------------------------------------ properties
@@ -372,7 +373,7 @@ class Session:
     def error(self) -> float:
         """The graph's error at the current estimate (cached with the estimate: on 10k poses it takes ~50 ms)."""
         estimate = self.estimate()
-        cached = getattr(self, "_error_cache", None)
+        cached = self._error_cache
         if cached is None or cached[0] is not estimate:
             cached = self._error_cache = (estimate, self.graph().error(estimate))
         return cached[1]

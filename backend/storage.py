@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import queue
 import re
 import sqlite3
 import threading
@@ -82,8 +83,7 @@ class FactorLog:
         try:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                seq = int(self._db.execute("INSERT INTO log (kind, payload, wall_time) VALUES (?, ?, ?)",
-                                           ("batch", orjson.dumps(factors), time.time())).lastrowid)
+                seq = self._insert("batch", orjson.dumps(factors))
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
@@ -117,11 +117,14 @@ class FactorLog:
     def _append(self, kind: str, payload: bytes) -> int:
         try:
             with self._transaction():
-                cursor = self._db.execute("INSERT INTO log (kind, payload, wall_time) VALUES (?, ?, ?)",
-                                          (kind, payload, time.time()))
-            return int(cursor.lastrowid)
+                return self._insert(kind, payload)
         except sqlite3.Error as exc:
             raise StorageError(f"could not commit to the factor log {self.path}: {exc}") from exc
+
+    def _insert(self, kind: str, payload: bytes) -> int:
+        """One log row, inside the caller's transaction; its sequence number."""
+        return int(self._db.execute("INSERT INTO log (kind, payload, wall_time) VALUES (?, ?, ?)",
+                                    (kind, payload, time.time())).lastrowid)
 
     def _transaction(self):
         return _Transaction(self._db)
@@ -181,16 +184,13 @@ class _Committer:
 
     def __init__(self, log: FactorLog) -> None:
         self.log = log
-        self._jobs: list[PendingCommit | None] = []
-        self._ready = threading.Condition()
+        self._jobs: queue.SimpleQueue[PendingCommit | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name=f"commit-{log.path.name}", daemon=True)
         self._thread.start()
 
     def commit(self, seq: int) -> PendingCommit:
         job = PendingCommit(self.log, seq)
-        with self._ready:
-            self._jobs.append(job)
-            self._ready.notify()
+        self._jobs.put(job)
         # Waiting until the thread is inside sqlite (GIL released) is what makes the overlap real: once the
         # caller enters a GTSAM call, a thread that has not started yet could not start until it returned.
         job.started.wait()
@@ -198,10 +198,7 @@ class _Committer:
 
     def _run(self) -> None:
         while True:
-            with self._ready:
-                while not self._jobs:
-                    self._ready.wait()
-                job = self._jobs.pop(0)
+            job = self._jobs.get()
             if job is None:
                 return
             job.started.set()
@@ -216,9 +213,7 @@ class _Committer:
             job.done.set()
 
     def stop(self) -> None:
-        with self._ready:
-            self._jobs.append(None)
-            self._ready.notify()
+        self._jobs.put(None)
         self._thread.join(timeout=10)
 
 
