@@ -73,6 +73,10 @@ class SessionHost:
                 config = config or SessionConfig()
                 self.log.set_meta(name=name, config=config.model_dump(), created=time.time(), format=1)
         self.session = self._restore(config or SessionConfig())
+        if self.log is not None and self.batches_since_checkpoint >= host.checkpoint_every:
+            # The last run stopped between a batch and the checkpoint it made due: take it now, at the same
+            # place in the history, so the restored smoother matches an uninterrupted one.
+            self._checkpoint()
         self.restore_s = time.perf_counter() - start
 
     def _restore(self, config: SessionConfig) -> Session:

@@ -126,3 +126,29 @@ def test_a_write_that_interrupts_an_idle_refinement_is_served(tmp_path) -> None:
     ours.send({"op": "stop"})
     thread.join(timeout=10)
     assert not thread.is_alive()
+
+
+def test_a_checkpoint_lost_to_a_crash_is_taken_at_restart(tmp_path) -> None:
+    """Killed between the batch that made a checkpoint due and the checkpoint: the restarted host checkpoints
+    at the same place, so it continues bit-identically to a host that was never interrupted."""
+    config = HostConfig(idle_refine_s=0, checkpoint_every=3)
+    batches = [[prior("r/0", "p")]] + [[between(f"r/{i - 1}", f"r/{i}", f"b{i}")] for i in range(1, 8)]
+    reference = SessionHost("s", tmp_path / "reference", SessionConfig(), config)
+    for batch in batches:
+        reference.apply(batch)
+
+    crashed = SessionHost("s", tmp_path / "crashed", SessionConfig(), config)
+    crashed._checkpoint = lambda: None  # the process dies before any checkpoint is written
+    for batch in batches[:3]:
+        crashed.apply(batch)
+    crashed.close()
+    restarted = SessionHost("s", tmp_path / "crashed", None, config)
+    try:
+        assert restarted.batches_since_checkpoint == 0
+        for batch in batches[3:]:
+            restarted.apply(batch)
+        got = restarted.session.trajectory_arrays()["r"][1]
+        assert (got == reference.session.trajectory_arrays()["r"][1]).all()
+    finally:
+        restarted.close()
+        reference.close()
