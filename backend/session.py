@@ -41,8 +41,16 @@ from backend.factors.specs import (
 )
 from backend.records import BatchResult, DecisionEvent, FactorRecord, FactorResult, Spec, Update
 from backend.validation import parse_factors
-from backend.verification import Candidate, Decision, Status, Verifier, closure_factor
-from backend.verification.robust import RobustKernelVerifier
+from backend.verification import (
+    Candidate,
+    Decision,
+    RobustKernelConfig,
+    Status,
+    Verifier,
+    VerifierConfig,
+    closure_factor,
+    make_verifier,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +78,10 @@ class SessionConfig(BaseModel):
     settle_updates: int = Field(default=3, ge=0, description="How many extra updates such a batch gets.")
     refine_max_iterations: int = Field(default=100, ge=1)
     refine_relative_tolerance: float = Field(default=1e-7, gt=0)
+    verifier: VerifierConfig = Field(
+        default_factory=RobustKernelConfig, description="How loop closures are judged: `robust-kernel` accepts "
+        "every closure behind a robust kernel; `consistency` gates each against the estimate (calibrated χ²), "
+        "needs mutual support where the gate is weak, and retracts closures that stop fitting.")
 
     def isam2_params(self, factorization: str | None = None) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
@@ -146,7 +158,7 @@ class Session:
                  verifier: Verifier | None = None) -> None:
         self.name = name
         self.config = config or SessionConfig()
-        self.verifier = verifier or RobustKernelVerifier()
+        self.verifier = verifier or make_verifier(self.config.verifier)
         self.codec = KeyCodec()
         self._factorization = self.config.factorization
         self._isam = gtsam.ISAM2(self.config.isam2_params(self._factorization))
@@ -480,6 +492,7 @@ class Session:
             "seed_bias_keys": np.array(bias_keys, dtype=np.uint64),
             "seed_biases": np.array([values.atConstantBias(k).vector() for k in bias_keys]).reshape(-1, 6),
             "decisions": [astuple(d) for d in self._decisions],
+            "verifier": self.verifier.export_state(),
             "stamps": dict(self._stamps),
             "robot_indices": {name: state.indices[:] for name, state in self._robots.items()},
         }
@@ -517,6 +530,8 @@ class Session:
             robot_state.latest_key = session.codec.pose(PoseKey(robot, robot_state.latest_index))
             session._known.update(session.codec.pose(PoseKey(robot, i)) for i in indices)
         session._decisions = [DecisionEvent(*row) for row in state["decisions"]]
+        if state.get("verifier") is not None:
+            session.verifier.restore_state(state["verifier"])
         session._batches = state["batches"]
         seed = [session._records[i] for i in state["seed_records"]]
         graph = gtsam.NonlinearFactorGraph()

@@ -13,8 +13,8 @@ A false measurement claims what a place recogniser's false positive claims: "the
 place", i.e. a relative pose within ``CLAIM_RADIUS`` m (uniform per axis, in the plane for planar graphs) and a
 uniformly random heading (a random rotation in 3D), plus noise drawn from its covariance. Its covariance is that
 of a true loop closure chosen at random, so covariance never tells false from true. Groups draw the first
-closure's claim that way and derive the others from the reference solution (batch LM of the outlier-free
-graph) so the group is consistent with the odometry.
+closure's claim that way and derive the others, noise-free, from the reference solution (batch LM of the
+outlier-free graph) so the group is exactly consistent with the odometry.
 
 Labels are in factor ids: ``true-e<n>`` for the graph's loop closures, ``false-<m>`` (``false-g<g>-<m>`` in a
 group) for injected ones; odometry is ``odo-e<n>``. Each false closure rides in the batch that adds its later
@@ -175,8 +175,9 @@ def inject(graph: PoseGraph, policy: str, outliers: float, seed: int,
         D = Xa0.compose(_claim(rng, graph.planar)).compose(Xb0.inverse())
         for k in range(size):
             i, j = indices[a0 + k], indices[b0 + k]
+            # Noise-free: the group is exactly consistent with the reference, the hardest case for a verifier (noise
+            # drawn from a pessimistic stated covariance would make it inconsistent to a calibrated test).
             z = reference[i].inverse().compose(D).compose(reference[j])
-            z = z.compose(_noise(rng, information, graph.planar))
             info.false.append(FalseClosure(i, j, z, information, f"{FALSE_PREFIX}g{g}-{m}", g))
             m += 1
     return info

@@ -5,8 +5,10 @@
 
 ``--outliers`` is a fraction (``0.5`` or ``50%``) of the true closures, or an absolute count (``1000``).
 Precision and recall are over the closures' statuses at the end of the stream (labels from factor ids, see
-``outliers.py``). Both runs (with outliers and the verifier; without outliers and the default verifier,
-``stream_s_no_verifier``) time ``Session.apply`` on parsed specs and are refined once at the end (LM); ATE
+``outliers.py``). Both runs (with outliers and the consistency verifier; without outliers and the default
+verifier, ``stream_s_no_verifier``) time ``Session.apply`` on parsed specs, each verifying stream right after a
+plain one (``--repeat N`` alternates N of each and reports medians; ``time_ratio`` is their ratio), and are
+refined once at the end (LM); ATE
 (SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution
 (then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
 Multi-hypothesis edges (City10000) are benchmarked by ``multi_hypothesis.py``.
@@ -35,8 +37,8 @@ from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
 
 SWEEP_FRACTIONS = (0.1, 0.5, 1.0, 5.0)
-SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500")
-_PLAIN: dict[str, tuple[float, dict[int, gtsam.Pose3]]] = {}
+SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500", "w10000")
+_PLAIN_POSES: dict[str, dict[int, gtsam.Pose3]] = {}  # the outlier-free solution, per dataset
 
 
 def _stream(batches, session: Session) -> float:
@@ -70,17 +72,20 @@ def _reference(name: str, graph) -> dict[int, gtsam.Pose3]:
 
 
 def run(name: str, policy: str, outliers: float | int, seed: int = 0,
-        config: ConsistencyConfig | None = None) -> dict:
+        config: ConsistencyConfig | None = None, repeat: int = 1) -> dict:
     graph = catalogue.load_graph(name)
     reference = _reference(name, graph)
-    if name not in _PLAIN:
-        plain = Session(name)
-        seconds = _stream(list(graph_stream(graph)), plain)
-        _PLAIN[name] = (seconds, _poses(plain, graph.indices))
-    plain_s, plain_poses = _PLAIN[name]
+    plain_stream = list(graph_stream(graph))
     batches, info = labelled_stream(graph, policy, outliers, seed)
-    session = Session(name, verifier=ConsistencyVerifier(config))
-    stream_s = _stream(batches, session)
+    plain_times, times = [], []
+    for _ in range(repeat):  # side by side: each verifying stream right after a plain one (a shared machine)
+        plain = Session(name)
+        plain_times.append(_stream(plain_stream, plain))
+        _PLAIN_POSES.setdefault(name, _poses(plain, graph.indices))
+        session = Session(name, verifier=ConsistencyVerifier(config))
+        times.append(_stream(batches, session))
+    plain_s, stream_s = float(np.median(plain_times)), float(np.median(times))
+    plain_poses = _PLAIN_POSES[name]
     closures = [r for r in session.records if r.candidate is not None]
     accepted_true = sum(1 for r in closures if r.status == "accepted" and is_true(r.spec.id))
     accepted_false = sum(1 for r in closures if r.status == "accepted" and is_false(r.spec.id))
@@ -94,12 +99,15 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "ate_m": _ate(_poses(session, graph.indices), reference),
         "ate_outlier_free_m": _ate(plain_poses, reference),
         "stream_s": round(stream_s, 3), "stream_s_no_verifier": round(plain_s, 3),
+        "time_ratio": round(stream_s / plain_s, 3),
+        "variance_factor": session.verifier.variance_factor,
         "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
     }
 
 
 COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "accepted_true", "accepted_false",
-           "precision", "recall", "ate_m", "ate_outlier_free_m", "stream_s", "stream_s_no_verifier", "retractions"]
+           "precision", "recall", "ate_m", "ate_outlier_free_m", "stream_s", "stream_s_no_verifier", "time_ratio",
+           "retractions"]
 
 
 def table(rows: list[dict]) -> str:
@@ -114,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--sweep", action="store_true")
+    parser.add_argument("--repeat", type=int, default=1, help="streams of each kind, alternating; medians reported")
     parser.add_argument("--config", type=json.loads, default={},
                         help='ConsistencyConfig overrides as JSON, e.g. \'{"covariance": "newest"}\'')
     args = parser.parse_args(argv)
@@ -127,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(args.dataset[0], args.policy, args.outliers)]
     rows = []
     for d, p, x in jobs:
-        rows.append(run(d, p, x, args.seed, config))
+        rows.append(run(d, p, x, args.seed, config, args.repeat))
         print(json.dumps(rows[-1]), flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -70,6 +70,14 @@ class Verifier(ABC):
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         """One decision per candidate (same order), judged against the estimate before this batch."""
 
+    def export_state(self) -> object | None:
+        """What a checkpoint must hold to restore this verifier exactly (picklable); ``None``: stateless."""
+        return None
+
+    def restore_state(self, state: object) -> None:
+        """Inverse of :meth:`export_state`, on a verifier built from the same configuration."""
+        del state  # a stateless verifier has nothing to restore
+
     def review(self, view: SessionView) -> list[Decision]:
         """After an update: decisions that change earlier ones (``retracted`` accepted closures, ``accepted``
         pending ones). The default verifier never changes its mind."""

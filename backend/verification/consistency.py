@@ -37,18 +37,21 @@ from typing import Literal, Protocol
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
 from backend.verification.geometry import PathCovariance
-from backend.verification.robust import make_kernel
+from backend.verification.robust import KernelName, make_kernel
 
 
 class ConsistencyConfig(BaseModel):
     """Thresholds of :class:`ConsistencyVerifier` (probabilities of the χ²(6) distribution)."""
 
+    model_config = ConfigDict(extra="forbid")
+
+    name: Literal["consistency"] = "consistency"
     gate_probability: float = Field(default=0.9999, gt=0, lt=1, description="χ² gate of a new candidate.")
     retract_probability: float = Field(default=0.999999, gt=0, lt=1,
                                        description="Whitened residual of an accepted closure that retracts it.")
@@ -66,7 +69,20 @@ class ConsistencyConfig(BaseModel):
     max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
     regate_every: int = Field(default=5, ge=1, description="Re-gate a pending candidate at most this often "
                               "(reviews), and only if a closure came or went since its last gate.")
-    default_kernel: str = Field(default="cauchy")
+    default_kernel: KernelName = Field(default="cauchy")
+    group_sample: int = Field(default=7, ge=1, description="Closures of a provisional group tested at a check.")
+    confirm_after: int = Field(default=50, ge=0, description="Reviews a provisional group stands before it can "
+                               "be confirmed (once σ0² is calibrated).")
+    hypothesis_margin: float = Field(default=9.0, gt=0, description="Of two conflicting provisional groups, the "
+                                     "one whose closures fit the measurements worse by this much (median d², a "
+                                     "likelihood ratio of e^(margin/2)) is refuted.")
+    calibrate: bool = Field(default=True, description="Scale every χ² test by the variance factor σ0² estimated "
+                            "from the innovations of accepted closures (stated covariances are often pessimistic).")
+    calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
+    calibration_window: int = Field(default=500, ge=1, description="σ0² is the median over this many of the most "
+                                    "recently accepted closures.")
+    min_variance_factor: float = Field(default=1e-3, gt=0, le=1, description="Floor of σ0² (its ceiling is 1: "
+                                       "the gate never becomes looser than the stated covariances).")
 
 
 def between_jacobians(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray,
@@ -91,6 +107,11 @@ class _Entry:
     reason: str = ""  # of the last status change
     gated: tuple[int, float, float] | None = None  # (path-graph version, d², ratio) of the last gate
     kernel: RobustKernel | None = None
+    raw_d2: float = 0.0  # uncalibrated d² of its latest gate
+    dof: int = 6
+    group: int | None = None  # provisional group: accepted on mutual support behind a weak gate
+    refuted: bool = False  # retracted with its group: never re-admitted
+    leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
 
 
 class MarginalView(SessionView, Protocol):
@@ -124,8 +145,21 @@ class ConsistencyVerifier(Verifier):
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
         self._clique_memo: tuple[tuple[int, ...], set[int]] = ((), set())
         self._view: MarginalView | None = None
+        self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
+        self._groups: dict[int, tuple[int, list[int]]] = {}  # provisional: id -> (review accepted, members)
+        self._groups_changed = False
+        self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
+        self.variance_factor = 1.0
 
     # ------------------------------------------------------------------------------------- interface
+    def export_state(self) -> dict:
+        state = dict(self.__dict__)
+        state["_view"], state["_poses"], state["_marginals"] = None, {}, {}
+        return state
+
+    def restore_state(self, state: object) -> None:
+        self.__dict__.update(state)  # type: ignore[arg-type]
+
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
         out: list[Decision] = []
@@ -135,22 +169,27 @@ class ConsistencyVerifier(Verifier):
             entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
             entry.reviews = 1
             _, S, d2 = self.innovation(c, view)
-            ratio = self._ratio(entry, S)
+            ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
             entry.gated = (self._paths.version, d2, ratio)
-            if d2 > self.gate:
+            conflict = self._conflict_d2(entry, d2)
+            if conflict is not None:
+                entry.gated = (self._paths.version, conflict, max(ratio, self.config.weak_gate_ratio * 2))
+                self._pending.append(c.index)
+                self._set(entry, Status.PENDING, self._conflict_reason(c, d2, conflict))
+            elif d2 > self.gate:
                 self._set(entry, Status.REJECTED, self._reject_reason(c, d2))
             elif ratio <= self.config.weak_gate_ratio:
                 strong.append((c.index, d2, ratio))
             else:
                 self._pending.append(c.index)
-                self._set(entry, Status.PENDING, f"{_who(c)}: d²={d2:.1f} ≤ {self.gate:.1f} but a weak gate "
-                          f"(prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
+                self._set(entry, Status.PENDING, f"{_who(c)}: {self._d2_text(d2)} ≤ {self.gate:.1f} but a weak "
+                          f"gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
                           f"waiting for a consistent set of {self.config.min_support}")
         if strong:
             clique = set(self._max_clique([i for i, _, _ in strong])) if len(strong) > 1 else {strong[0][0]}
             for index, d2, ratio in strong:
                 entry = self._entries[index]
-                why = (f"d²={d2:.1f} ≤ χ²(6, {self.config.gate_probability})={self.gate:.1f}, "
+                why = (f"{self._d2_text(d2)} ≤ χ²(6, {self.config.gate_probability})={self.gate:.1f}, "
                        f"prediction/measurement variance {ratio:.1f}")
                 if index in clique:
                     self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
@@ -174,9 +213,13 @@ class ConsistencyVerifier(Verifier):
         if self._pending:
             changes += self._judge_pending()
         changes += self._fit_check(full)
+        if full or self._groups_changed:
+            changes += self._check_groups(full)
+            self._groups_changed = False
         if full:
             changes += self._readmit()
-        return changes
+        last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
+        return [d for d in changes if last[d.candidate.index] is d]
 
     # ------------------------------------------------------------------------------------- estimate
     def _begin(self, view: SessionView) -> None:
@@ -188,7 +231,7 @@ class ConsistencyVerifier(Verifier):
         for f in factors:
             u, v = f.keys()[0], f.keys()[1]
             if not self._paths.has_edge(u, v):
-                self._paths.add(u, v, _covariance(f.noiseModel()), self._pose(v))
+                self._paths.add(u, v, _covariance(f.noiseModel()), self._pose(v), f.measured())
 
     def _pose(self, key: int) -> gtsam.Pose3:
         pose = self._poses.get(key)
@@ -212,9 +255,17 @@ class ConsistencyVerifier(Verifier):
         mode = "joint" if exact else self.config.covariance
         S = None
         if mode == "path":
-            rel = self._paths.relative(c.key_from, c.key_to, T_b)
-            if rel is not None:
-                S = Hb @ rel @ Hb.T + entry.R
+            Ad = T_b.inverse().AdjointMap()
+            W = self._paths.chain_world(c.key_from, c.key_to)
+            if W is not None:  # the odometry chain's bound, O(1): enough to refuse most false candidates
+                S = Hb @ Ad @ W @ Ad.T @ Hb.T + entry.R
+                raw = _mahalanobis2(e, S)
+                if raw / self.variance_factor > self.gate:
+                    entry.raw_d2, entry.dof = raw, _dof(e)
+                    return e, S, raw / self.variance_factor
+            W = self._paths.world(c.key_from, c.key_to)
+            if W is not None:
+                S = Hb @ Ad @ W @ Ad.T @ Hb.T + entry.R
         if S is None and mode == "joint" and self._view.predicted_pose(c.key_from) is None and \
                 self._view.predicted_pose(c.key_to) is None:
             P = self._view.joint_marginal_covariance(c.key_from, c.key_to)
@@ -224,8 +275,20 @@ class ConsistencyVerifier(Verifier):
             later = max(c.key_from, c.key_to)
             H = Hb if later == c.key_to else Ha
             S = H @ self._marginal(later) @ H.T + entry.R
-        d2 = _mahalanobis2(e, S)
-        return e, S, d2
+        raw = _mahalanobis2(e, S)
+        entry.raw_d2, entry.dof = raw, _dof(e)
+        return e, S, raw / self.variance_factor
+
+    def _calibrate(self, entry: _Entry) -> None:
+        """σ0²: the median of accepted innovations over χ²'s median. Innovations of true closures on a graph
+        whose covariances are k times too large are k times too small (intel: 1/50), so an uncalibrated gate
+        passes a false closure that a calibrated one refuses."""
+        if not self.config.calibrate or not np.isfinite(entry.raw_d2):
+            return
+        self._units.append(entry.raw_d2 / _CHI2_MEDIAN[entry.dof])
+        if len(self._units) >= self.config.calibration_min_samples:
+            window = self._units[-self.config.calibration_window:]
+            self.variance_factor = float(np.clip(np.median(window), self.config.min_variance_factor, 1.0))
 
     def _marginal(self, key: int) -> np.ndarray:
         if key not in self._marginals:
@@ -242,9 +305,13 @@ class ConsistencyVerifier(Verifier):
             return float("inf")
         return float(np.max(np.linalg.eigvals(np.linalg.solve(entry.R, S - entry.R)).real))
 
+    def _d2_text(self, d2: float) -> str:
+        """A calibrated d² as the reasons quote it: with σ0² once it differs from 1."""
+        return f"d²={d2:.1f}" if self.variance_factor == 1.0 else f"d²/σ0²={d2:.1f} (σ0²={self.variance_factor:.3g})"
+
     def _reject_reason(self, c: Candidate, d2: float) -> str:
-        return (f"{_who(c)}: d²={d2:.1f} > χ²(6, {self.config.gate_probability})={self.gate:.1f} against the "
-                "current estimate")
+        return (f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {self.config.gate_probability})={self.gate:.1f} against "
+                "the current estimate")
 
     def _judge_pending(self) -> list[Decision]:
         changes: list[Decision | None] = []
@@ -261,6 +328,9 @@ class ConsistencyVerifier(Verifier):
                 if self.config.refine_weak and ratio > self.config.weak_gate_ratio and d2 <= self.gate:
                     _, S, d2 = self.innovation(c, exact=True)
                     ratio = self._ratio(entry, S)
+                conflict = self._conflict_d2(entry, d2)
+                if conflict is not None:
+                    d2, ratio = conflict, max(ratio, self.config.weak_gate_ratio * 2)
                 entry.gated = (self._paths.version, d2, ratio)
             _, d2, ratio = entry.gated
             if d2 > self.gate:
@@ -284,10 +354,12 @@ class ConsistencyVerifier(Verifier):
             for index, d2, ratio in weak:
                 entry = self._entries[index]
                 strong = ratio <= self.config.weak_gate_ratio
-                why = (f"d²={d2:.1f} ≤ {self.gate:.1f}, " + (f"prediction/measurement variance {ratio:.1f}" if strong
-                       else f"a weak gate (prediction/measurement variance {ratio:.0f} > "
-                       f"{self.config.weak_gate_ratio:g})"))
+                power = (f"prediction/measurement variance {ratio:.1f}" if strong else
+                         f"a weak gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g})")
+                why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
                 if strong or (index in clique and len(clique) >= self.config.min_support):
+                    if not strong:
+                        entry.group = self._group_of(clique)
                     changes.append(self._accept(entry, f"{why}; in a mutually consistent set of {len(clique)} "
                                                 f"(PCM maximum clique over {len(pool)})"))
                 elif entry.reviews >= self.config.max_pending_reviews:
@@ -304,6 +376,10 @@ class ConsistencyVerifier(Verifier):
         return [c for c in changes if c is not None]
 
     def _accept(self, entry: _Entry, why: str) -> Decision | None:
+        if entry.group is None and self._groups:
+            entry.leans = self._dependent_group(entry)  # strong only thanks to a provisional group: falls with it
+            if entry.leans is not None:
+                self._dependents.setdefault(entry.leans, []).append(entry.candidate.index)
         kernel = self._kernel(entry)
         c = entry.candidate
         decision = self._set(entry, Status.ACCEPTED,
@@ -311,13 +387,152 @@ class ConsistencyVerifier(Verifier):
         self._link(entry, True)
         self._accepted.append(c.index)
         self._accepted_at.append((self._reviews, c.index))
+        if entry.group is None:  # a provisional group must not calibrate the test that will judge it
+            self._calibrate(entry)
+        else:
+            self._groups[entry.group][1].append(c.index)
+            self._groups_changed = True
         return decision
+
+    def _group_of(self, clique: set[int]) -> int:
+        """The provisional group a weakly gated clique joins: that of a member already in one, else a new one."""
+        for i in sorted(clique):
+            group = self._entries[i].group
+            if group is not None and group in self._groups:
+                return group
+        group = len(self._entries) + self._reviews * 1_000_003  # unique, deterministic
+        self._groups[group] = (self._reviews, [])
+        return group
+
+    @property
+    def calibrated(self) -> bool:
+        return not self.config.calibrate or len(self._units) >= self.config.calibration_min_samples
+
+    def _dependent_group(self, entry: _Entry) -> int | None:
+        """The provisional group on the lightest path between ``entry``'s poses, if any (its gate leaned on it)."""
+        by_edge = {self._entries[i].edge: g for g, (_, members) in self._groups.items() for i in members
+                   if self._entries[i].status is Status.ACCEPTED}
+        c = entry.candidate
+        return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
+
+    def _provisional_edges(self) -> list[int]:
+        """The graph edges of every provisional group and of the closures that leaned on one."""
+        return [e for g in self._groups for e in self._group_edges(g)]
+
+    def _group_edges(self, group: int) -> list[int]:
+        indices = self._groups[group][1] + self._dependents.get(group, [])
+        return [self._entries[i].edge for i in indices
+                if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
+
+    def _conflict_d2(self, entry: _Entry, d2: float) -> float | None:
+        """For a candidate the estimate refuses while provisional groups stand: its d² against the measurements
+        without them, if that passes (the candidate contradicts a group, not the evidence); else None."""
+        if d2 <= self.gate or not self._groups:
+            return None
+        c = entry.candidate
+        chain = self._paths.chain_measured(c.key_from, c.key_to)
+        if chain is not None and self._measured_d2(entry, *chain) > self.gate:
+            return None  # it contradicts the odometry itself (the O(1) test refuses most false candidates)
+        prov = self._provisional_edges()
+        if not set(prov).intersection(self._paths.path_edges(c.key_from, c.key_to)):
+            return None  # its poses are not linked through a group: no group is what it contradicts
+        alone = self._cycle_d2(entry, prov)
+        return alone if alone is not None and alone <= self.gate else None
+
+    def _conflict_reason(self, c: Candidate, d2: float, alone: float) -> str:
+        return (f"{_who(c)}: d²/σ0²={d2:.1f} > {self.gate:.1f} against the estimate but {alone:.1f} against the "
+                "measurements without the provisional group(s) it contradicts; waiting for a consistent set of "
+                f"{self.config.min_support} to compete with them")
+
+    def _check_groups(self, full: bool) -> list[Decision]:
+        """Judge the provisional groups (closures accepted on mutual support behind a weak gate) against the
+        measurements that include none of them: dead reckoning along the lightest path of odometry and confirmed
+        closures. A false group bends the estimate until it fits it, so only that test can refute it.
+
+        - A group that fails it is refuted. Of conflicting groups (each fits alone, not with the others), the
+          one that fits worse by ``hypothesis_margin`` is refuted.
+        - A refuted group is retracted for good, and the candidates rejected while it stood are judged again.
+        - At a full check, once σ0² is calibrated, a group that fits is confirmed (no longer provisional)."""
+        if not self._groups:
+            return []
+        prov = self._provisional_edges()
+        alone: dict[int, float] = {}
+        with_others: dict[int, float] = {}
+        for group, (_, members) in self._groups.items():
+            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+            own = self._group_edges(group)
+            sample = _spread(live, self.config.group_sample)  # a group is judged by its median: a sample will do
+            d2s = [d2 for d2 in (self._cycle_d2(e, prov) for e in sample) if d2 is not None]
+            if d2s:
+                alone[group] = float(np.median(d2s))
+                if len(self._groups) > 1:
+                    others = [d2 for d2 in (self._cycle_d2(e, own) for e in sample) if d2 is not None]
+                    with_others[group] = float(np.median(others)) if others else alone[group]
+        refuted = {g for g, d2 in alone.items() if d2 > self.gate}
+        conflicted = [g for g in alone if g not in refuted and with_others.get(g, 0.0) > self.gate]
+        if len(conflicted) >= 1:
+            best = min(alone[g] for g in alone if g not in refuted)
+            refuted |= {g for g in conflicted if alone[g] - best > self.config.hypothesis_margin}
+        changes: list[Decision] = []
+        for group in sorted(refuted):
+            since, members = self._groups.pop(group)
+            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+            for e in live:
+                e.refuted = True
+                # accepted in this very review: it never reached the graph, so it is simply rejected
+                status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
+                changes.append(self._set(e, status, f"{_who(e.candidate)}: its group of {len(live)} is "
+                                         f"refuted by the measurements without provisional groups: median "
+                                         f"d²/σ0²={alone[group]:.1f} (best competing {min(alone.values()):.1f}, "
+                                         f"gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})"))
+                self._link(e, False)
+            for i in self._dependents.pop(group, []):  # they leaned on it: judged again, from the next review
+                e = self._entries[i]
+                if e.status is Status.ACCEPTED:
+                    e.leans, e.gated, e.reviews = None, None, 0
+                    changes.append(self._set(e, Status.PENDING, f"{_who(e.candidate)}: judged again: its gate "
+                                             "leaned on a group since refuted"))
+                    self._link(e, False)
+                    self._pending.append(i)
+            self._requeue_rejected(since)
+        if self.calibrated:  # old enough to have met its competitors: confirmed
+            for group in [g for g in alone if g not in refuted and g not in conflicted and
+                          self._groups[g][0] <= self._reviews - self.config.confirm_after]:
+                for i in self._groups.pop(group)[1]:
+                    self._entries[i].group = None
+                for i in self._dependents.pop(group, []):
+                    self._entries[i].leans = None
+        return changes
+
+    def _cycle_d2(self, entry: _Entry, without: list[int]) -> float | None:
+        c = entry.candidate
+        found = self._paths.measured(c.key_from, c.key_to, without)
+        return None if found is None else self._measured_d2(entry, *found)
+
+    def _measured_d2(self, entry: _Entry, h: gtsam.Pose3, W: np.ndarray) -> float:
+        """Calibrated d² of ``entry`` against the dead-reckoned ``h ≈ T_a⁻¹T_b`` with world covariance ``W``."""
+        c = entry.candidate
+        e = gtsam.Pose3.Logmap(c.T_from_to.between(h))
+        Jinv = gtsam.Pose3.LogmapDerivative(e)
+        Ad = self._pose(c.key_to).inverse().AdjointMap()
+        S = Jinv @ Ad @ W @ Ad.T @ Jinv.T + entry.R
+        return _mahalanobis2(e, S) / self.variance_factor
+
+    def _requeue_rejected(self, since: int) -> None:
+        """Candidates the gate rejected since review ``since`` (a refuted group may have bent the estimate they
+        were judged against) are judged again from the next review on."""
+        for index, entry in self._entries.items():
+            if (entry.status is Status.REJECTED and not entry.refuted and entry.batch >= since
+                    and index not in self._pending):
+                entry.gated, entry.reviews = None, 0
+                self._pending.append(index)
+        self._pending.sort()
 
     def _link(self, entry: _Entry, active: bool) -> None:
         c = entry.candidate
         if entry.edge is None:
             if active:
-                entry.edge = self._paths.add(c.key_from, c.key_to, entry.R, self._pose(c.key_to))
+                entry.edge = self._paths.add(c.key_from, c.key_to, entry.R, self._pose(c.key_to), c.T_from_to)
         else:
             self._paths.set_active(entry.edge, active)
 
@@ -344,7 +559,7 @@ class ConsistencyVerifier(Verifier):
         Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
         Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
         S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
-        d2 = _mahalanobis2(e, S)
+        d2 = _mahalanobis2(e, S) / self.variance_factor
         return d2 <= self.gate, d2
 
     def _max_clique(self, indices: list[int]) -> list[int]:
@@ -373,10 +588,11 @@ class ConsistencyVerifier(Verifier):
         expand([], list(range(n)))
         return [indices[k] for k in best]
 
-    def _residual2(self, entry: _Entry) -> float:
+    def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:
+        """Whitened residual² of ``entry`` at the current estimate, over σ0² when ``calibrated``."""
         c = entry.candidate
         e, _, _ = between_jacobians(self._pose(c.key_from), self._pose(c.key_to), c.T_from_to)
-        return float(e @ entry.info @ e)
+        return float(e @ entry.info @ e) / (self.variance_factor if calibrated else 1.0)
 
     def _fit_check(self, full: bool) -> list[Decision]:
         changes = []
@@ -405,7 +621,7 @@ class ConsistencyVerifier(Verifier):
     def _readmit(self) -> list[Decision]:
         changes = []
         for entry in list(self._entries.values()):
-            if entry.status is not Status.RETRACTED:
+            if entry.status is not Status.RETRACTED or entry.refuted:
                 continue
             r2 = self._residual2(entry)
             if r2 <= self.gate:
@@ -426,7 +642,7 @@ class ConsistencyVerifier(Verifier):
             return RobustKernel(name=name, parameter=parameter)
         name, parameter, _ = make_kernel(None, self.config.default_kernel)
         if parameter is not None:
-            parameter = float(max(parameter, np.ceil(2 * np.sqrt(self._residual2(entry)))))
+            parameter = float(max(parameter, np.ceil(2 * np.sqrt(self._residual2(entry, calibrated=False)))))
         return RobustKernel(name=name, parameter=parameter)
 
     def _set(self, entry: _Entry, status: Status, reason: str, kernel: RobustKernel | None = None
@@ -440,6 +656,21 @@ class ConsistencyVerifier(Verifier):
     @property
     def statuses(self) -> dict[int, Status]:
         return {i: e.status for i, e in self._entries.items()}
+
+
+def _spread(items: list, n: int) -> list:
+    """At most ``n`` of ``items``, evenly spread (first and last included)."""
+    if len(items) <= n:
+        return items
+    return [items[int(round(k * (len(items) - 1) / (n - 1)))] for k in range(n)] if n > 1 else items[-1:]
+
+
+_CHI2_MEDIAN = {3: float(chi2.ppf(0.5, 3)), 6: float(chi2.ppf(0.5, 6))}
+
+
+def _dof(e: np.ndarray) -> int:
+    """3 for a planar innovation (a 2D graph lifted to SE(3): rx, ry, tz exactly zero), else 6."""
+    return 3 if max(abs(e[0]), abs(e[1]), abs(e[5])) < 1e-9 else 6
 
 
 def _mahalanobis2(e: np.ndarray, S: np.ndarray) -> float:

@@ -18,7 +18,7 @@ current estimate (a loop correction rotates old parts of the map).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import gtsam
 import numpy as np
@@ -43,13 +43,23 @@ class PathCovariance:
         self._w = np.zeros(1024)
         self._on = np.zeros(1024, dtype=bool)  # active and the first factor of its pair (the one Dijkstra sees)
         self._C = np.zeros((1024, 6, 6))  # world frame
+        # Chains: a node created by a factor from the tail of a chain extends it. Prefix sums of W along a chain
+        # give the chain's path bound between two of its nodes in O(1) (_P per node, _chain/_parent_edge).
+        self._P = np.zeros((1024, 6, 6))
+        self._chain: list[int] = []
+        self._parent_edge: list[int] = []
+        self._tails: list[int] = []
+        self._H: list[gtsam.Pose3] = []  # dead reckoning along its chain from the chain's first node
         self._cov: list[np.ndarray] = []  # factor covariance, its own frame
+        self._z: list[gtsam.Pose3] = []  # factor measurement, T_u⁻¹ T_v
         self._active: list[bool] = []
-        self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's first factor
+        self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
+        self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
         self.version = 0  # bumps when a path between existing poses can change (not for a new leaf)
         self._csr: tuple[int, int, csr_matrix] | None = None
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trees_key: tuple[int, int] = (-1, -1)
+        self._masked: tuple[tuple, csr_matrix, dict[tuple[int, int], int], dict[int, tuple]] | None = None
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -65,10 +75,14 @@ class PathCovariance:
         u, v = self._node.get(key_u), self._node.get(key_v)
         return u is not None and v is not None and (u, v) in self._pair
 
-    def add(self, key_u: int, key_v: int, cov: np.ndarray, T_v: gtsam.Pose3) -> int:
-        """Add the factor ``u -> v`` (covariance ``cov`` in its own frame, ``T_v`` the current estimate of v)."""
+    def add(self, key_u: int, key_v: int, cov: np.ndarray, T_v: gtsam.Pose3, z: gtsam.Pose3) -> int:
+        """Add the factor ``u -> v`` measuring ``z`` (covariance ``cov`` in its own frame, ``T_v`` the current
+        estimate of v)."""
         leaf = key_u not in self._node or key_v not in self._node
+        extends = key_u in self._node and key_v not in self._node
         u, v = self._id(key_u), self._id(key_v)
+        if len(self._chain) < len(self._keys):
+            self._grow_nodes(u, v, extends)
         edge = self._n_edges
         if edge == len(self._u):
             grow = len(self._u)
@@ -81,8 +95,14 @@ class PathCovariance:
         self._u[edge], self._v[edge] = u, v
         self._w[edge] = float(np.trace(cov)) + 1e-12
         self._C[edge] = world_covariance(T_v, cov)
+        if extends and self._chain[v] == self._chain[u] and self._parent_edge[v] == -1:
+            self._parent_edge[v] = edge
+            self._P[v] = self._P[u] + self._C[edge]
+            self._H[v] = self._H[u].compose(z)
         self._cov.append(cov)
+        self._z.append(z)
         self._active.append(True)
+        self._pair_edges.setdefault((min(u, v), max(u, v)), []).append(edge)
         if (u, v) not in self._pair:
             self._pair[(u, v)] = self._pair[(v, u)] = edge
             self._on[edge] = True
@@ -90,28 +110,57 @@ class PathCovariance:
             self.version += 1
         return edge
 
+    def _grow_nodes(self, u: int, v: int, extends: bool) -> None:
+        while len(self._chain) < len(self._keys):
+            n = len(self._chain)
+            if n == len(self._P):
+                self._P = np.concatenate([self._P, np.zeros_like(self._P)])
+            if n == v and extends and self._tails[self._chain[u]] == u:
+                chain = self._chain[u]
+                self._tails[chain] = v
+            else:  # a new chain (its first node, or a node reached from the middle of a chain)
+                chain = len(self._tails)
+                self._tails.append(n)
+            self._chain.append(chain)
+            self._parent_edge.append(-1)
+            self._H.append(gtsam.Pose3())
+            self._P[n] = 0.0
+
+    def chain_world(self, key_a: int, key_b: int) -> np.ndarray | None:
+        """``W`` along the chain of odometry joining ``a`` and ``b`` (None unless one chain holds both): an upper
+        bound like the lightest path's, in O(1), looser or not (neither dominates the other)."""
+        a, b = self._node.get(key_a), self._node.get(key_b)
+        if a is None or b is None or self._chain[a] != self._chain[b]:
+            return None
+        return self._P[max(a, b)] - self._P[min(a, b)]
+
+    def chain_measured(self, key_a: int, key_b: int) -> tuple[gtsam.Pose3, np.ndarray] | None:
+        """:meth:`measured` along the chain of odometry joining ``a`` and ``b`` (None unless one chain holds
+        both), in O(1): the test of a closure against odometry alone."""
+        W = self.chain_world(key_a, key_b)
+        if W is None:
+            return None
+        return self._H[self._node[key_a]].between(self._H[self._node[key_b]]), W
+
     def set_active(self, edge: int, active: bool) -> None:
         if self._active[edge] == active:
             return
         self._active[edge] = active
         u, v = int(self._u[edge]), int(self._v[edge])
-        first = self._pair[(u, v)]
-        if first == edge or not self._active[first]:
-            # the pair's representative: the first active factor of the pair, if any
-            for other in [first] + [e for e in range(self._n_edges) if e != first and
-                                    {int(self._u[e]), int(self._v[e])} == {u, v}]:
-                if self._active[other]:
-                    self._pair[(u, v)] = self._pair[(v, u)] = other
-                    break
-            rep = self._pair[(u, v)]
-            self._on[[e for e in range(self._n_edges) if {int(self._u[e]), int(self._v[e])} == {u, v}]] = False
-            self._on[rep] = self._active[rep]
+        edges = self._pair_edges[(min(u, v), max(u, v))]
+        rep = next((e for e in edges if self._active[e]), edges[0])
+        self._pair[(u, v)] = self._pair[(v, u)] = rep
+        self._on[edges] = False
+        self._on[rep] = self._active[rep]
         self.version += 1
 
     def refresh(self, estimate: Callable[[int], gtsam.Pose3]) -> None:
         """Re-express every factor's world covariance at the current estimate."""
         for edge in range(self._n_edges):
             self._C[edge] = world_covariance(estimate(self._keys[int(self._v[edge])]), self._cov[edge])
+        for node, edge in enumerate(self._parent_edge):  # parents precede their children
+            if edge >= 0:
+                self._P[node] = self._P[int(self._u[edge])] + self._C[edge]
 
     def _graph(self) -> csr_matrix:
         n, m = len(self._keys), self._n_edges
@@ -131,24 +180,84 @@ class PathCovariance:
             tree = self._trees[source] = (dist, pred.tolist())
         return tree
 
+    def _path(self, a: int, b: int, tree: tuple[np.ndarray, list] | None = None,
+              pair: dict[tuple[int, int], int] | None = None) -> list[tuple[int, int]] | None:
+        """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``."""
+        dist, pred = tree or self._tree(b)
+        if not np.isfinite(dist[a]):
+            return None
+        pair = pair or self._pair
+        steps = []
+        node = a
+        while node != b:
+            parent = pred[node]
+            steps.append((pair[(node, parent)], node))
+            node = parent
+        return steps
+
+    def path_edges(self, key_a: int, key_b: int) -> list[int]:
+        """The factors of the lightest path from ``a`` to ``b`` (empty if none)."""
+        a, b = self._node.get(key_a), self._node.get(key_b)
+        if a is None or b is None:
+            return []
+        return [e for e, _ in self._path(a, b) or []]
+
+    def _masked_tree(self, b: int, hidden: tuple[int, ...]) -> tuple[tuple[np.ndarray, list], dict]:
+        """Shortest-path tree to ``b`` in the graph without the factors ``hidden`` (cached per hidden set)."""
+        key = (self.version, len(self._keys), hidden)
+        if self._masked is None or self._masked[0] != key:
+            m = self._n_edges
+            on = self._on[:m].copy()
+            pair: dict[tuple[int, int], int] = {}
+            hide = set(hidden)
+            for e in hidden:
+                if not on[e]:
+                    continue
+                on[e] = False
+                u, v = int(self._u[e]), int(self._v[e])
+                other = next((o for o in self._pair_edges[(min(u, v), max(u, v))]
+                              if self._active[o] and o not in hide), None)
+                if other is not None:
+                    on[other] = True
+                    pair[(u, v)] = pair[(v, u)] = other
+            graph = csr_matrix((self._w[:m][on], (self._u[:m][on], self._v[:m][on])), shape=(len(self._keys),) * 2)
+            self._masked = (key, graph, {**self._pair, **pair} if pair else self._pair, {})
+        _, graph, pair, trees = self._masked
+        tree = trees.get(b)
+        if tree is None:
+            dist, pred = dijkstra(graph, directed=False, indices=b, return_predecessors=True)
+            tree = trees[b] = (dist, pred.tolist())
+        return tree, pair
+
     def world(self, key_a: int, key_b: int) -> np.ndarray | None:
         """``W`` of the lightest path from ``a`` to ``b`` (None if none)."""
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
             return None
-        dist, pred = self._tree(b)
-        if not np.isfinite(dist[a]):
+        steps = self._path(a, b)
+        if steps is None:
             return None
-        pair = self._pair
-        edges = []
-        node = a
-        while node != b:
-            parent = pred[node]
-            edges.append(pair[(node, parent)])
-            node = parent
-        if not edges:
+        if not steps:
             return np.zeros((6, 6))
-        return self._C[edges].sum(axis=0)
+        return self._C[[e for e, _ in steps]].sum(axis=0)
+
+    def measured(self, key_a: int, key_b: int, without: Collection[int] = ()
+                 ) -> tuple[gtsam.Pose3, np.ndarray] | None:
+        """``(h, W)`` along the lightest path from ``a`` to ``b`` that avoids the factors ``without``: ``h`` the
+        composition of the path's measurements (dead reckoning of ``T_a⁻¹T_b``, independent of the estimate, so
+        a closure is tested against the evidence that does not include it), ``W`` as in :meth:`world`."""
+        a, b = self._node.get(key_a), self._node.get(key_b)
+        if a is None or b is None:
+            return None
+        tree, pair = self._masked_tree(b, tuple(sorted(e for e in without if self._active[e])))
+        steps = self._path(a, b, tree, pair)
+        if steps is None:
+            return None
+        h = gtsam.Pose3()
+        for e, node in steps:
+            h = h.compose(self._z[e] if int(self._u[e]) == node else self._z[e].inverse())
+        W = self._C[[e for e, _ in steps]].sum(axis=0) if steps else np.zeros((6, 6))
+        return h, W
 
     def relative(self, key_a: int, key_b: int, T_b: gtsam.Pose3) -> np.ndarray | None:
         """Upper bound on the covariance of ``T_a⁻¹T_b`` (right perturbation at b); None without a path."""

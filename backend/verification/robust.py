@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import lru_cache
+from typing import Literal
 
 import gtsam
+from pydantic import BaseModel, ConfigDict
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
@@ -62,6 +64,18 @@ def _kernel_spec(name: str, parameter: float | None) -> RobustKernel:
 def _accept_reason(name: str, parameter: float | None) -> str:
     kernel_text = "no robust kernel" if parameter is None else f"a robust {name} kernel (k={parameter:g})"
     return f"accepted without verification by the default verifier, with {kernel_text}"
+
+
+KernelName = Literal["huber", "cauchy", "dcs", "gm", "tukey", "welsch", "none"]
+
+
+class RobustKernelConfig(BaseModel):
+    """The default verifier's one setting: the kernel of a closure whose client chose none."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: Literal["robust-kernel"] = "robust-kernel"
+    default_kernel: KernelName = "cauchy"
 
 
 class RobustKernelVerifier(Verifier):

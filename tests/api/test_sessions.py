@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tests.api.helpers import make_settings, open_client, square_loop
+from tests.api.helpers import loop_closure, make_settings, open_client, square_loop
 
 
 def test_default_session_exists(client):
@@ -50,3 +50,28 @@ def test_refine(client):
     result = client.post("/v1/sessions/default/refine")
     assert result.status_code == 200, result.text
     assert set(result.json()) >= {"installed", "initial_error", "final_error", "iterations"}
+
+
+def test_a_session_can_choose_the_consistency_verifier(client):
+    body = {"name": "gated", "config": {"verifier": {"name": "consistency", "gate_probability": 0.999}}}
+    created = client.post("/v1/sessions", json=body)
+    assert created.status_code == 201, created.text
+    assert created.json()["config"]["verifier"]["name"] == "consistency"
+    assert client.get("/v1/sessions/gated").json()["verifier"] == "consistency"
+    wrong = loop_closure("r/4", "r/1", 7.0, id="wrong")  # odometry says r/1 is 3 m behind r/4
+    reply = client.post("/v1/sessions/gated/factors", json={"factors": square_loop("r", 5) + [wrong]})
+    assert reply.status_code == 200, reply.text
+    decisions = {d["id"]: d for d in client.get("/v1/sessions/gated/loop-closures").json()["decisions"]}
+    assert decisions["wrong"]["status"] == "rejected" and "d²" in decisions["wrong"]["reason"]
+    assert decisions["r-lc"]["status"] != "rejected"
+    default = {d["id"]: d["status"] for d in client.get("/v1/sessions/default/loop-closures").json()["decisions"]}
+    assert default == {}
+
+
+def test_an_unknown_verifier_is_refused(client):
+    response = client.post("/v1/sessions", json={"name": "x", "config": {"verifier": {"name": "magic"}}})
+    assert response.status_code == 422
+    assert response.json()["error"]["field"].startswith("config.verifier"), response.json()
+    typo = client.post("/v1/sessions", json={"name": "x", "config": {"verifier": {"name": "consistency",
+                                                                                   "gate": 0.9}}})
+    assert typo.status_code == 422 and "gate" in typo.json()["error"]["field"], typo.json()

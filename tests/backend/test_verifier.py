@@ -78,12 +78,13 @@ def _truth(n: int) -> list[gtsam.Pose3]:
     return poses
 
 
-def _graph(n: int = 60, seed: int = 0) -> PoseGraph:
+def _graph(n: int = 60, seed: int = 0, noise_scale: float = 0.5) -> PoseGraph:
+    """Odometry noise ``noise_scale`` times the stated sigmas; closures are exact."""
     rng = np.random.default_rng(seed)
     truth = _truth(n)
     edges = []
     for k in range(1, n):
-        noise = gtsam.Pose3.Expmap(rng.normal(size=6) * SIGMAS * 0.5)
+        noise = gtsam.Pose3.Expmap(rng.normal(size=6) * SIGMAS * noise_scale)
         edges.append(Edge(k - 1, k, truth[k - 1].between(truth[k]).compose(noise), INFO))
     for k in range(40, n):  # true closures onto the first lap (a lap is 40 poses)
         edges.append(Edge(k - 40, k, truth[k - 40].between(truth[k]), INFO))
@@ -185,7 +186,8 @@ def test_path_bound_is_conservative_against_the_joint_marginal():
         f = r.gtsam_factor
         if isinstance(f, gtsam.BetweenFactorPose3) and r.active and r.candidate is None:
             R = f.noiseModel().R()
-            paths.add(f.keys()[0], f.keys()[1], np.linalg.inv(R.T @ R), session.pose_estimate(f.keys()[1]))
+            paths.add(f.keys()[0], f.keys()[1], np.linalg.inv(R.T @ R), session.pose_estimate(f.keys()[1]),
+                      f.measured())
 
     def key(i: int) -> int:
         return session.codec.pose(PoseKey("r", i))
@@ -251,3 +253,55 @@ def test_group_closures_are_mutually_consistent():
 def test_config_thresholds_are_chi2_quantiles():
     v = ConsistencyVerifier(ConsistencyConfig(gate_probability=0.99))
     assert v.gate == pytest.approx(16.81, abs=0.01)
+
+
+# ------------------------------------------------------------------------- configuration, state, calibration
+def test_session_config_chooses_the_verifier_and_a_checkpoint_restores_it_exactly():
+    from backend.session import SessionConfig
+
+    g = _graph()
+    truth = _truth(60)
+    extra = {45: [_closure(5, 45, gtsam.Pose3(gtsam.Rot3.Rz(2.0), np.array([0.3, 0.2, 0])), "false-x")],
+             50: [_closure(8, 50, truth[8].between(truth[50]).compose(gtsam.Pose3(gtsam.Rot3(), [0, 0.4, 0])),
+                           "false-y")]}
+    batches = _with_extra(g, extra)
+    config = SessionConfig(verifier={"name": "consistency"})
+    whole = Session("t", config)
+    assert isinstance(whole.verifier, ConsistencyVerifier)
+    restored = Session("t", config)
+    for k, b in enumerate(batches):
+        for s in (whole, restored):
+            s.apply(parse_factors(b.factors))
+        if k == 47:  # mid-stream, with pending candidates and a calibrated variance factor in the verifier
+            whole.checkpoint()
+            restored.checkpoint()
+            restored = Session.from_state(restored.export_state())
+            assert restored.verifier.variance_factor == whole.verifier.variance_factor
+    assert [d[:-1] for d in map(_astuple, whole.decisions)] == [d[:-1] for d in map(_astuple, restored.decisions)]
+    assert _status(whole) == _status(restored)
+    for i in (0, 30, 59):
+        key = whole.codec.pose(PoseKey("r", i))
+        assert whole.pose_estimate(key).equals(restored.pose_estimate(key), 1e-9)
+
+
+def _astuple(d) -> tuple:
+    from dataclasses import astuple
+
+    return astuple(d)
+
+
+def test_variance_factor_calibrates_a_pessimistic_graph():
+    """Odometry and closures 10x more precise than stated (variance factor 0.01): the calibrated gate refuses a
+    false closure 0.25 m off that the stated covariances cannot tell from drift."""
+    g = _graph(noise_scale=0.1)
+    truth = _truth(60)
+    z = truth[15].between(truth[55]).compose(gtsam.Pose3(gtsam.Rot3.Rz(0.02), np.array([0.0, 0.25, 0])))
+    batches = _with_extra(g, {55: [_closure(15, 55, z, "false-near")]})
+    calibrated = _run(batches, ConsistencyVerifier(ConsistencyConfig(calibration_min_samples=10)))
+    assert [d.status for d in calibrated.decisions if d.id == "false-near"] == ["rejected"]
+    assert 0.001 <= calibrated.verifier.variance_factor <= 0.05
+    assert _status(calibrated)["false-near"] == "rejected"
+    assert all(v == "accepted" for k, v in _status(calibrated).items() if k.startswith("true-"))
+    stated = _run(batches, ConsistencyVerifier(ConsistencyConfig(calibration_min_samples=10, calibrate=False)))
+    assert stated.verifier.variance_factor == 1.0
+    assert _status(stated)["false-near"] == "accepted"
