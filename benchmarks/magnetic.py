@@ -10,7 +10,11 @@ per repetition, so their maps join), and scores:
   each run so that its start is at its first POSI point (the anchor prior puts it there already);
 - anchoring: every run has a prior at its first POSI point with the AHRS heading, sigmas 1 m and 0.35 rad.
 
-Weinberg K is calibrated per phone model on the *other* trials' logs of that phone (leave-trial-out).
+Weinberg K is calibrated per phone model on the *other* trials' logs of that phone (leave-trial-out), and so is
+the building's corridor grid for the heading priors (``--grid calibrated``: the directions of the other trials'
+POSI legs mod 90°; the three trials walk one building). ``--grid own`` estimates it from each walk's AHRS instead
+(biased here by the same disturbances the priors are meant to remove), ``--grid off`` and ``--no-closures`` are
+the ablations: PDR + closures, PDR + heading priors.
 
 The scaling check replays a query repetition against a map of 1 log and of 10 logs (every other repetition of
 every trial, each its own robot anchored at its first POSI point), and prints the per-query matching time of both.
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -35,6 +40,7 @@ from frontends.base import ServiceLink
 from frontends.client import PosegraphClient
 from frontends.magnetic import MagneticConfig, MagneticFrontEnd, SignatureMap
 from frontends.magnetic.groundtruth import GroundTruth, LocalTangentPlane
+from frontends.magnetic.manhattan import dominant_direction
 from frontends.magnetic.pdr import calibrate_weinberg, dead_reckon
 from frontends.magnetic.reader import SensorLog, read_log
 from frontends.replay_http import trajectory_poses
@@ -43,7 +49,7 @@ from posegraphd.launcher import running_server
 log = logging.getLogger("magnetic")
 TRUE_RADIUS_M = 2.0
 KEYS = ["trial", "runs", "keyframes", "closures_posted", "closures_accepted", "true_accepted", "false_accepted",
-        "precision", "recall", "posi_err_pdr_m", "posi_err_fused_m", "match_ms_p50"]
+        "precision", "recall", "posi_err_pdr_m", "posi_err_fused_m", "match_ms_p50", "heading_priors"]
 
 
 def log_path(folder: Path, trial: str, rep: str) -> Path:
@@ -66,6 +72,20 @@ def calibrated_ks(logs: dict[tuple[str, str], SensorLog], config: MagneticConfig
         chosen = [walks[n] for n, lg in logs.items() if n[0] != trial and lg.device == device]
         ks[device, trial] = calibrate_weinberg([f for f, _ in chosen], [d for _, d in chosen])
     return ks
+
+
+def calibrated_grid_deg(logs: dict[tuple[str, str], SensorLog], trial: str, min_m: float = 3.0) -> float:
+    """The building's corridor grid (deg CCW from East, mod 90) from the *other* trials' reference paths: the
+    directions of their POSI legs of at least ``min_m``, weighted by length (the trials share one building)."""
+    headings, weights = [], []
+    for (t, _), lg in logs.items():
+        if t == trial:
+            continue
+        legs = np.diff(LocalTangentPlane(*lg.posi[0, 1:3]).to_local(lg.posi[:, 1], lg.posi[:, 2]), axis=0)
+        length = np.linalg.norm(legs, axis=1)
+        headings.extend(np.arctan2(legs[length >= min_m, 1], legs[length >= min_m, 0]))
+        weights.extend(length[length >= min_m])
+    return math.degrees(dominant_direction(np.asarray(headings), np.asarray(weights)))
 
 
 def replay(client: PosegraphClient, session: str, runs: list[tuple[str, SensorLog, float]],
@@ -118,7 +138,8 @@ def score(trial: str, names: list[str], runs: list[tuple[str, SensorLog, float]]
            "false_accepted": len(accepted) - true_accepted,
            "precision": true_accepted / len(accepted) if accepted else float("nan"),
            "recall": recall(reports, kf_gt, accepted), "posi_err_pdr_m": float(np.mean(errs_pdr)),
-           "posi_err_fused_m": float(np.mean(errs_fused)), "match_ms_p50": float(np.median(ms)) if ms else 0.0}
+           "posi_err_fused_m": float(np.mean(errs_fused)), "match_ms_p50": float(np.median(ms)) if ms else 0.0,
+           "heading_priors": sum(r.extra["heading_priors"] for r in reports.values())}
     return row, curves
 
 
@@ -174,7 +195,8 @@ def plot(curves: dict, robots: list[str], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def scaling(client: PosegraphClient, logs: dict, trial: str, plane: LocalTangentPlane, ks: dict) -> list[dict]:
+def scaling(client: PosegraphClient, logs: dict, trial: str, plane: LocalTangentPlane, ks: dict,
+            config: MagneticConfig) -> list[dict]:
     """Per-query matching time of one repetition against a 1-log and a 10-log map."""
     query = (trial, "02")
     others = [k for k in logs if k != query]
@@ -184,7 +206,7 @@ def scaling(client: PosegraphClient, logs: dict, trial: str, plane: LocalTangent
     for name, maps in (("1x", small), ("10x", large)):
         runs = [(f"m{t}{r}", logs[(t, r)], ks[logs[(t, r)].device, t]) for t, r in maps]
         runs.append(("query", logs[query], ks[logs[query].device, trial]))
-        reports, _ = replay(client, f"scaling-{trial}-{name}", runs, plane)
+        reports, _ = replay(client, f"scaling-{trial}-{name}", runs, plane, config)
         q = reports["query"].extra
         stats = np.array(q["query_stats"])
         rows.append({"map": name, "map_logs": len(maps), "map_m": sum(reports[r].extra["distance_m"]
@@ -202,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--out", type=Path, default=PROJECT_ROOT / "out" / "magnetic", help="PNG folder")
     parser.add_argument("--no-scaling", action="store_true", help="skip the 1x / 10x map timing")
+    parser.add_argument("--grid", choices=["calibrated", "own", "off"], default="calibrated",
+                        help="heading priors toward the corridor grid: calibrated on the other trials' POSI legs "
+                        "(leave-trial-out), estimated from each walk's own AHRS, or none")
+    parser.add_argument("--no-closures", action="store_true", help="post no loop closures (ablation)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     folder = shared_datasets_root() / "magnetic" / "ipin2023_t3"
@@ -209,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
     logs = all_logs(folder)
     config = MagneticConfig()
     ks = calibrated_ks(logs, config)
+    config.manhattan.enabled = args.grid != "off"
+    if args.grid == "calibrated":
+        config.manhattan.dominant_deg = calibrated_grid_deg(logs, args.trial)
+    config.matcher.enabled = not args.no_closures
     log.info("logs read and K calibrated in %.1f s", time.perf_counter() - start)
     reps = ["01", "02", "03", "04"]
     plane = LocalTangentPlane(*logs[(args.trial, "01")].posi[0, 1:3])
@@ -219,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         scenarios = [[r] for r in reps] + [reps]
         for names in scenarios:
             runs = [(f"rep{r}", logs[(args.trial, r)], ks[logs[(args.trial, r)].device, args.trial]) for r in names]
-            reports, fused = replay(client, f"trial{args.trial}-{'-'.join(names)}", runs, plane)
+            reports, fused = replay(client, f"trial{args.trial}-{'-'.join(names)}", runs, plane, config)
             row, curves = score(args.trial, names, runs, reports, fused, plane)
             log.info("%s replayed and scored at %.1f s", names, time.perf_counter() - start)
             rows.append(row)
@@ -228,10 +258,13 @@ def main(argv: list[str] | None = None) -> int:
                 plot(curves, [r for r, _, _ in runs], png, f"IPIN 2023 T3 trial {args.trial}: four repetitions, "
                      f"one session (fused err {row['posi_err_fused_m']:.2f} m, PDR {row['posi_err_pdr_m']:.2f} m)")
         if not args.no_scaling:
-            scale_rows = scaling(client, logs, args.trial, plane, ks)
+            scale_rows = scaling(client, logs, args.trial, plane, ks, config)
         client.close()
     table = [{**r, "runs": "+".join(r["runs"])} for r in rows]
     print(markdown_table(table, KEYS))
+    print(f"heading priors: {args.grid}" + (f", grid {config.manhattan.dominant_deg:.1f} deg (leave-trial-out)"
+                                             if args.grid == "calibrated" else "")
+          + ("; no loop closures" if args.no_closures else ""))
     print("Weinberg K (leave-trial-out): " + ", ".join(f"{d} {t}: {k:.3f}" for (d, t), k in sorted(ks.items())
                                                       if t == args.trial))
     if scale_rows:

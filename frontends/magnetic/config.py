@@ -51,6 +51,8 @@ class SignatureConfig(BaseModel):
 class MatcherConfig(BaseModel):
     """Subsequence DTW of the recent stretch against the map, pruned by pose uncertainty and LB_Keogh."""
 
+    enabled: bool = Field(default=True, description="Search for loop closures (off: odometry and priors only).")
+
     query_m: float = Field(default=14.0, gt=0, description="Length of the recent stretch matched (m).")
     min_query_std_ut: float = Field(default=1.5, ge=0, description="A flatter stretch is not distinctive (µT).")
     self_exclusion_m: float = Field(default=20.0, ge=0, description="The robot's own last metres beyond the "
@@ -58,6 +60,9 @@ class MatcherConfig(BaseModel):
     length_ratios: tuple[float, ...] = Field(default=(0.88, 1.0, 1.12),
                                              description="Candidate lengths relative to the query (step length "
                                              "errors stretch signatures).")
+    own_length_ratios: tuple[float, ...] = Field(default=(1.0,), description="The same against the robot's own "
+                                                 "earlier path: one walk shares one step-length scale error, so "
+                                                 "its passes differ only by the step-to-step noise DTW absorbs.")
     end_stride: int = Field(default=2, ge=1, description="Candidate ends every this many map samples.")
     band_fraction: float = Field(default=0.1, gt=0, le=1, description="Sakoe-Chiba band, fraction of the query.")
     gate_sigmas: float = Field(default=3.0, gt=0, description="Spatial gate: Mahalanobis radius of the query "
@@ -76,6 +81,27 @@ class MatcherConfig(BaseModel):
     sigma_along_m: float = Field(default=0.6, gt=0, description="Along-track sigma of a perfect match (m).")
     sigma_cross_m: float = Field(default=0.6, gt=0, description="Cross-track sigma (corridor width) (m).")
     sigma_yaw_rad: float = Field(default=0.15, gt=0, description="Relative heading sigma of a match (rad).")
+
+
+class ManhattanConfig(BaseModel):
+    """Heuristic drift elimination: heading priors toward the building's dominant corridor directions on the
+    keyframes that end a straight stretch (:mod:`frontends.magnetic.manhattan`)."""
+
+    enabled: bool = Field(default=False, description="Post the heading priors. Off unless asked for: they need "
+                          "the building's grid, and a walk's own estimate (dominant_deg None) is bent by the very "
+                          "disturbances they should remove (IPIN 2023 trial 03: fused error 13.9 m, 4.0 m with "
+                          "a grid from the other trials' reference points).")
+    dominant_deg: float | None = Field(default=None, ge=0, lt=90, description="The building's grid direction "
+                                       "(deg CCW from East, mod 90), e.g. from a floor plan; None: estimated from "
+                                       "the walk's own AHRS headings on its straight stretches.")
+    window_steps: int = Field(default=6, ge=2, description="A keyframe ends a straight stretch when its last "
+                              "this many steps ...")
+    straight_tol_deg: float = Field(default=10.0, gt=0, description="... span less than this gyro heading (deg).")
+    max_gap_s: float = Field(default=1.0, gt=0, description="... and follow each other within this (s).")
+    max_offset_deg: float = Field(default=15.0, gt=0, le=45, description="Only a walking heading this near a "
+                                  "grid direction is pulled to it (HDE's threshold; farther: a diagonal corridor).")
+    sigma_deg: float = Field(default=6.0, gt=0, description="Heading prior sigma (deg): how straight corridors "
+                             "are and how well the walker follows them.")
 
 
 class AnchorConfig(BaseModel):
@@ -99,4 +125,5 @@ class MagneticConfig(BaseModel):
     keyframes: KeyframeConfig = KeyframeConfig()
     signature: SignatureConfig = SignatureConfig()
     matcher: MatcherConfig = MatcherConfig()
+    manhattan: ManhattanConfig = ManhattanConfig()
     anchor: AnchorConfig = AnchorConfig()

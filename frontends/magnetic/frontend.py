@@ -6,6 +6,9 @@ map with them and post the distinctive matches; the server's verifier decides ea
 Anchoring: every run gets a prior at its first ``POSI`` reference point (``AnchorConfig.mode = "posi"``) with the
 AHRS walking heading and loose sigmas, the start alignment the evaluation assumes anyway; loop closures, not
 the prior, tie the rest of the run to the map.
+
+Heading: the odometry turns with the AHRS; a keyframe that ends a straight stretch near one of the building's
+corridor directions also gets a heading prior toward it (``ManhattanConfig``, :mod:`frontends.magnetic.manhattan`).
 """
 
 from __future__ import annotations
@@ -21,8 +24,9 @@ import numpy as np
 from frontends.base import FrontEnd, FrontEndReport, ServiceLink, key, pose_wire
 from frontends.magnetic.config import MagneticConfig
 from frontends.magnetic.groundtruth import LocalTangentPlane
-from frontends.magnetic.matching import Match, SignatureMap, Track
-from frontends.magnetic.pdr import Steps, dead_reckon, keyframe_steps, relative_motion, wrap_angle
+from frontends.magnetic.manhattan import dominant_direction, keyframe_yaw_on_grid, straight_steps
+from frontends.magnetic.matching import Match, QueryStats, SignatureMap, Track
+from frontends.magnetic.pdr import Steps, dead_reckon, keyframe_steps, relative_motion, step_headings, wrap_angle
 from frontends.magnetic.reader import SensorLog, read_log
 from frontends.magnetic.signature import field_channels, resample_by_distance
 
@@ -93,6 +97,9 @@ class MagneticFrontEnd(FrontEnd):
         report = FrontEndReport(self.name, robot, measurements=len(steps))
         report.extra.update(keyframes=[], closures=[], match_ms=[], query_stats=[], steps=len(steps),
                             distance_m=float(steps.distance[-1]), device=sensor_log.device)
+        self._straight, self._dominant = self._straight_stretches(sensor_log, steps)
+        report.extra.update(heading_priors=0, dominant_deg=None if self._dominant is None
+                            else math.degrees(self._dominant))
         self._anchor(sensor_log, steps, link, robot, report)
         last_steps = keyframe_steps(steps, self.config.keyframes)
         for index, last in enumerate(last_steps, start=1):
@@ -102,6 +109,40 @@ class MagneticFrontEnd(FrontEnd):
         report.keyframes = len(last_steps) + 1
         report.wall_s = time.perf_counter() - start
         return report
+
+    def _straight_stretches(self, sensor_log: SensorLog, steps: Steps) -> tuple[np.ndarray, float | None]:
+        """Which steps end a straight stretch (judged on the gyro) and the grid direction (rad), or None when
+        heading priors are off."""
+        m = self.config.manhattan
+        if not m.enabled:
+            return np.zeros(len(steps), dtype=bool), None
+        gyro = step_headings(sensor_log, steps.t, self.config.heading.model_copy(update={"source": "gyro"}),
+                             sensor_log.start_s)
+        straight = straight_steps(gyro, steps.t, m.window_steps, math.radians(m.straight_tol_deg), m.max_gap_s)
+        if m.dominant_deg is not None:
+            return straight, math.radians(m.dominant_deg)
+        if not straight.any():
+            log.warning("%s: no straight stretch to estimate the corridor grid from; no heading priors",
+                        sensor_log.path)
+            return straight, None
+        return straight, dominant_direction(steps.heading[straight], steps.length[straight])
+
+    def _heading_prior(self, steps: Steps, last: int, T: gtsam.Pose3, robot: str, index: int) -> dict | None:
+        """A yaw prior on keyframe ``index`` (last step ``last``, estimated at ``T``) turning its straight
+        stretch's walking direction onto the nearest grid direction, or None if it is not straight or near one.
+        Translation is left to the other factors (sigmas of 1 km); roll, pitch and height stay planar."""
+        m = self.config.manhattan
+        if self._dominant is None or not self._straight[last]:
+            return None
+        target = keyframe_yaw_on_grid(float(T.rotation().yaw()), steps.heading[last - m.window_steps + 1:last + 1],
+                                      self._dominant, math.radians(m.max_offset_deg))
+        if target is None:
+            return None
+        xy = np.asarray(T.translation())[:2]
+        sigma = math.radians(m.sigma_deg)
+        return {"type": "prior", "key": key(robot, index),
+                "pose": pose_wire(planar_pose3(xy[0], xy[1], target)),
+                "sigmas": [0.01, 0.01, sigma, 1e3, 1e3, 0.01]}
 
     def _anchor(self, sensor_log: SensorLog, steps: Steps, link: ServiceLink, robot: str,
                 report: FrontEndReport) -> None:
@@ -130,7 +171,14 @@ class MagneticFrontEnd(FrontEnd):
         distance = float(steps.distance[last])
         pdr_xy = steps.positions(np.zeros(2))[last]
         yaw = float(T.rotation().yaw())
-        matches, stats = self.map.query(robot, distance, xy, var)
+        prior = self._heading_prior(steps, last, T, robot, index)
+        if prior is not None:
+            link.add(prior)
+            report.extra["heading_priors"] += 1
+        if cfg.matcher.enabled:
+            matches, stats = self.map.query(robot, distance, xy, var)
+        else:
+            matches, stats = [], QueryStats(ms=math.nan)
         self.map.add_keyframe(robot, index, distance, xy, var, pdr_xy, float(steps.heading[last]), yaw)
         report.extra["keyframes"].append({"index": index, "stamp": float(steps.t[last]),
                                           "pdr_xy": (self._pdr_xy0 + pdr_xy).tolist()})

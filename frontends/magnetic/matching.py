@@ -189,7 +189,10 @@ class SignatureMap:
                     stats: QueryStats) -> list[tuple[np.ndarray, np.ndarray]]:
         """Candidate windows near the query's position, per track and direction, with their metadata."""
         cfg = self.config
-        radius = cfg.gate_sigmas * math.sqrt(var_m2 + self._max_var) + cfg.gate_margin_m
+        # The ratio test compares the best with the best outside its neighbourhood (half a query each way):
+        # a gate narrower than that, as a well-constrained pose gives, would leave it nothing to compare with.
+        floor_m = 0.5 * cfg.query_m + cfg.gate_margin_m
+        radius = max(cfg.gate_sigmas * math.sqrt(var_m2 + self._max_var) + cfg.gate_margin_m, floor_m)
         lo = self._cell(xy - radius)
         hi = self._cell(xy + radius)
         if (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) <= len(self._grid):
@@ -205,7 +208,7 @@ class SignatureMap:
                 if name == robot and track.kf_s[k] > distance_m - cfg.query_m - cfg.self_exclusion_m:
                     continue
                 combined = var_m2 + track.kf_var[k]
-                limit = cfg.gate_sigmas * math.sqrt(combined) + cfg.gate_margin_m
+                limit = max(cfg.gate_sigmas * math.sqrt(combined) + cfg.gate_margin_m, floor_m)
                 kx, ky = track.kf_xy[k]
                 d2 = (kx - qx) ** 2 + (ky - qy) ** 2
                 if d2 <= limit * limit:
@@ -217,9 +220,9 @@ class SignatureMap:
         stats.gate_ms = 1e3 * (time.perf_counter() - gate_start)
         names = list(self.tracks)
         rows = []  # [track id, local end, global end, length, reverse, ratio]
-        ratios = np.asarray(cfg.length_ratios)
         for name, kfs in gated.items():
             track = self.tracks[name]
+            ratios = np.asarray(cfg.own_length_ratios if name == robot else cfg.length_ratios)
             stats.gated_keyframes += len(kfs)
             last = track.known - 1
             if name == robot:  # the robot's own recent path overlaps the query

@@ -14,9 +14,10 @@ from dtaidistance import dtw, dtw_ndim
 from frontends.base import FrontEndError, ServiceLink, load_frontend
 from frontends.client import PosegraphClient
 from frontends.magnetic import MagneticConfig, MagneticFrontEnd, SignatureMap
-from frontends.magnetic.config import HeadingConfig, KeyframeConfig, MatcherConfig, StepConfig
+from frontends.magnetic.config import HeadingConfig, KeyframeConfig, ManhattanConfig, MatcherConfig, StepConfig
 from frontends.magnetic.frontend import closure_measurement
 from frontends.magnetic.groundtruth import GroundTruth, LocalTangentPlane
+from frontends.magnetic.manhattan import dominant_direction, grid_heading, keyframe_yaw_on_grid, straight_steps
 from frontends.magnetic.matching import keogh_envelope, lb_keogh
 from frontends.magnetic.pdr import Steps, keyframe_steps, relative_motion, wrap_angle
 from frontends.magnetic.reader import read_log
@@ -211,6 +212,75 @@ def test_pose_gate_keeps_far_maps_out_of_the_search() -> None:
     assert matches == [] and stats.gated_keyframes == 0 and stats.candidates == 0
 
 
+def test_gate_reaches_past_the_ratio_tests_neighbourhood_however_certain_the_pose() -> None:
+    rng = np.random.default_rng(6)
+    field = _field(rng, 400)
+    config = MatcherConfig(query_m=12.0, min_query_std_ut=0.5)
+    smap = _map_with(field, config)  # keyframes every metre along x, variance 0.25 m²
+    smap.add_track("q", _straight(field[150:231], 0.25, 0.0, np.zeros(2)))
+    _, stats = smap.query("q", 80 * 0.25, np.array([57.5, 0.0]), 1e-6)
+    # 3σ + margin is 3.5 m (7 keyframes); half a query (6 m) + the 2 m margin: x = 50 .. 65 m
+    assert stats.gated_keyframes == 16
+
+
+def test_own_path_is_matched_unstretched_other_walks_at_every_length_ratio() -> None:
+    rng = np.random.default_rng(7)
+    field = _field(rng, 400)
+    config = MatcherConfig(query_m=12.0, min_query_std_ut=0.5, self_exclusion_m=0.0)
+    smap = _map_with(field, config)
+    loop = np.concatenate([field, field[:120]])  # the robot walks the map's path, then its first 30 m again
+    smap.add_track("q", _straight(loop, 0.25, 0.0, np.zeros(2)))
+    for k, d in enumerate(np.arange(0.0, (len(loop) - 1) * 0.25, 1.0)):
+        smap.add_keyframe("q", k, d, np.array([d % 100.0, 0.0]), 0.25, np.array([d, 0.0]), 0.0, 0.0)
+    matches, _ = smap.query("q", (len(loop) - 1) * 0.25, np.array([29.75, 0.0]), 4.0)
+    ratios = {m.robot: m.length_ratio for m in matches}
+    assert ratios["q"] == 1.0 and "map" in ratios
+
+
+def test_dominant_direction_folds_the_four_corridor_directions() -> None:
+    rng = np.random.default_rng(8)
+    grid = math.radians(20.0)
+    headings = grid + rng.integers(0, 4, 400) * 0.5 * math.pi + rng.normal(0, 0.05, 400)
+    assert math.degrees(dominant_direction(headings)) == pytest.approx(20.0, abs=0.5)
+    # a heading's weight counts: a long diagonal walk beside short grid steps pulls the estimate toward it
+    skewed = dominant_direction(np.array([grid, grid + math.radians(30.0)]), np.array([1.0, 3.0]))
+    assert math.degrees(grid) < math.degrees(skewed) < 50.0
+    with pytest.raises(FrontEndError, match="no dominant direction"):
+        dominant_direction(np.array([0.0, math.radians(45.0)]))
+
+
+def test_straight_steps_are_causal_and_broken_by_turns_and_pauses() -> None:
+    t = np.arange(30) * 0.5
+    t[22:] += 3.0  # a 3.5 s pause before step 22
+    heading = np.where(np.arange(30) < 10, 0.0, 0.5 * math.pi)  # a quarter turn at step 10
+    mask = straight_steps(heading, t, window_steps=4, tol_rad=math.radians(10.0), max_gap_s=1.0)
+    assert not mask[:3].any()  # fewer than 4 steps walked
+    assert mask[3:10].all() and not mask[10:13].any() and mask[13:22].all()  # the turn, then straight again
+    assert not mask[22:25].any() and mask[25:].all()  # a pause may hide a turn on the spot
+    late = heading.copy()
+    late[20:] += 1.0  # changing the future leaves the past alone
+    assert np.array_equal(straight_steps(late, t, 4, math.radians(10.0), 1.0)[:20], mask[:20])
+
+
+def test_grid_heading_snaps_only_near_a_grid_direction() -> None:
+    grid, near = math.radians(20.0), math.radians(15.0)
+    assert grid_heading(math.radians(31.0), grid, near) == pytest.approx(grid)
+    assert grid_heading(math.radians(100.0), grid, near) == pytest.approx(math.radians(110.0))
+    assert grid_heading(math.radians(-165.0), grid, near) == pytest.approx(math.radians(-160.0))
+    assert grid_heading(math.radians(195.0), grid, near) == pytest.approx(math.radians(-160.0))  # wraps
+    assert grid_heading(math.radians(45.0), grid, near) is None  # a diagonal corridor
+
+
+def test_keyframe_yaw_on_grid_turns_the_stretch_not_the_keyframe_onto_the_grid() -> None:
+    grid, near = math.radians(20.0), math.radians(15.0)
+    # the stretch runs at 30° in the estimate but the keyframe's last step swayed 6° left of it
+    stretch = np.radians([-4.0, -6.0, -5.0, 1.0]) + 1.0  # dead-reckoned: any frame, only offsets count
+    yaw = math.radians(30.0) - float(np.angle(np.mean(np.exp(1j * (stretch - stretch[-1])))))
+    target = keyframe_yaw_on_grid(yaw, stretch, grid, near)
+    assert target is not None and target - yaw == pytest.approx(math.radians(-10.0))
+    assert keyframe_yaw_on_grid(yaw + math.radians(25.0), stretch, grid, near) is None
+
+
 def test_plugin_is_registered() -> None:
     assert load_frontend("magnetic") is MagneticFrontEnd
 
@@ -219,18 +289,22 @@ def test_replay_of_a_real_log_through_a_live_server(shared_datasets: Path) -> No
     """One repetition: odometry for every keyframe, its own return leg closing on the outbound leg."""
     from posegraphd.launcher import running_server
 
-    source = shared_datasets / "magnetic" / "ipin2023_t3" / "IPIN2023_T3_TrainingTrial01_repetition01.txt"
+    # trial 02: one corridor out and back (trial 01's rep 01 alone gets no closure once heading priors move
+    # its estimate; its return leg matches only 12 % stretched)
+    source = shared_datasets / "magnetic" / "ipin2023_t3" / "IPIN2023_T3_TrainingTrial02_repetition01.txt"
     if not source.is_file():
         pytest.skip(f"{source} not found")
     with tempfile.TemporaryDirectory() as tmp, running_server(Path(tmp), "--in-memory") as server:
         with PosegraphClient(server.url) as client:
             client.create_session("mag")
             link = ServiceLink(client, "mag")
-            config = MagneticConfig(keyframes=KeyframeConfig(every_steps=4, every_m=3.0))
+            config = MagneticConfig(keyframes=KeyframeConfig(every_steps=4, every_m=3.0),
+                                    manhattan=ManhattanConfig(enabled=True, dominant_deg=20.0))
             report = MagneticFrontEnd(config).run(source, link, "walker")
             poses = link.trajectory("walker")
     assert report.keyframes == len(poses) > 30
     assert report.loop_closures_posted >= 1
+    assert report.extra["dominant_deg"] == pytest.approx(20.0) and report.extra["heading_priors"] > 0
     log = read_log(source)
     gt = GroundTruth.from_posi(log.posi, LocalTangentPlane(*log.posi[0, 1:3]))
     stamps = {kf["index"]: kf["stamp"] for kf in report.extra["keyframes"]}
