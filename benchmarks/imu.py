@@ -7,8 +7,12 @@
   keyframe at every GPS epoch from the second on, raw IMU between consecutive keyframes, every 10th fix a
   position factor (variance 0.07 m²), the first keyframe anchored at its GPS fix with identity rotation (the
   example leaves rotation free: here σ = 10 rad, the wire needs an SPD covariance), zero first velocity with
-  σ = 1000 m/s, bias prior σ = 0.1 m/s² / 5e-5 rad/s, the example's noise figures from the metadata file (bias
-  sigmas per sample scaled to random-walk densities as σ/dt, which scored better than σ/√dt).
+  σ = 1000 m/s, bias prior σ = 0.1 m/s² / 5e-5 rad/s, the example's noise figures from the metadata file. The
+  metadata's bias sigmas are per-sample figures whose conversion to the combined factor's random-walk densities
+  is not fixed by the file (the example itself widens its bias between-factors with the *cumulative* sample
+  count, so its bias noise grows over the drive): the densities are ``KITTI_BIAS_WALK_SCALE · σ/dt``, one
+  factor chosen by maximum marginal likelihood (``--bias-walk-evidence``, from the IMU data and the used fixes
+  only; the held-out fixes play no part in it).
   The first POST carries the first 2·10+1 keyframes, as the example's first update does. Scored at the fixes not
   used (held out) and at the used ones.
 - ``euroc``: V1_01 (200 Hz IMU, Vicon ground truth): keyframes at 5 Hz on ground-truth stamps, the first one
@@ -51,6 +55,14 @@ EUROC = catalogue.shared_datasets_root() / "euroc_v101"  # POSEGRAPHD_DATASETS, 
 #: orientation error): x1 5.39 cm / 1.14 deg, x2 4.41 / 1.09, x3 4.16 / 1.31, x5 4.14 / 1.72, x10 4.49 / 2.11;
 #: x2 over seeds 1-3: 4.21-4.52 cm, 0.37-0.71 deg.
 EUROC_NOISE_SCALE = 2.0
+#: KITTI: the bias random-walk densities are this times the metadata's per-sample bias sigmas over dt, for
+#: accelerometer and gyroscope alike (the file's ratio kept; the unknown is the one conversion factor). Chosen by
+#: type-II maximum likelihood: the Laplace-approximated log-evidence of the IMU data and the *used* fixes
+#: (``--bias-walk-evidence``; the held-out fixes are never read), measured here: x0.1 (σ/√dt) -3851, x0.5 -832,
+#: x1 -641.0, x1.2 -628.2, x1.3 -625.7, x1.4 -624.8, x1.5 -625.2, x1.6 -626.3, x2 -636.0, x3 -668.7. The
+#: maximum, ~14 σ/√dt, is about the time-average of the example's own sqrt(cumulative count) widening (14.4).
+#: Leave-one-out prediction of the used fixes is flat for factors 1-10 (2.28-2.30 m mean) and picks nothing.
+KITTI_BIAS_WALK_SCALE = 1.4
 
 
 def _key(i: int) -> str:
@@ -73,7 +85,7 @@ def _rows(array: np.ndarray) -> list[list[float]]:
 
 
 # ------------------------------------------------------------------------------------------- kitti
-def kitti_setup(skip: int = 10) -> dict:
+def kitti_setup(skip: int = 10, bias_walk_scale: float = KITTI_BIAS_WALK_SCALE) -> dict:
     meta_file = gtsam.findExampleDataFile("KittiEquivBiasedImu_metadata.txt")
     meta = [float(x) for x in Path(meta_file).read_text().splitlines()[1].split()]
     (_, _, _, _, _, _, acc_sigma, gyro_sigma, integration_sigma, acc_bias_sigma, gyro_bias_sigma, avg_dt) = meta
@@ -83,8 +95,8 @@ def kitti_setup(skip: int = 10) -> dict:
     params = {
         "accel_noise_density": acc_sigma, "gyro_noise_density": gyro_sigma,
         "integration_sigma": max(integration_sigma, 1e-8),
-        "accel_bias_random_walk": float(acc_bias_sigma / avg_dt),
-        "gyro_bias_random_walk": float(gyro_bias_sigma / avg_dt),
+        "accel_bias_random_walk": float(bias_walk_scale * acc_bias_sigma / avg_dt),
+        "gyro_bias_random_walk": float(bias_walk_scale * gyro_bias_sigma / avg_dt),
         "gravity": [0.0, 0.0, -9.8], "initial_bias": [0.0] * 6,
         "bias_prior_sigmas": [0.1] * 3 + [5e-5] * 3, "max_sample_gap_s": 0.05,
     }
@@ -125,6 +137,99 @@ def score_kitti(setup: dict, trajectory: dict) -> dict:
     return {"ate_m": float(used.mean()), "ate_rmse_m": float(np.sqrt((used**2).mean())),
             "heldout_err_mean_m": float(held.mean()), "heldout_err_max_m": float(held.max()),
             "heldout_err_rmse_m": float(np.sqrt((held**2).mean())), "rot_err_deg": None}
+
+
+def _sigmas_noise(factor: dict) -> gtsam.noiseModel.Base:
+    if "covariance" in factor:
+        return gtsam.noiseModel.Gaussian.Covariance(np.asarray(factor["covariance"], dtype=float))
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(factor["sigmas"], dtype=float))
+
+
+def kitti_log_evidence(setup: dict) -> dict:
+    """Laplace-approximated log marginal likelihood of the IMU data and the used fixes under ``setup``'s IMU
+    parameters, up to a constant that does not depend on them: ``-E(x*) - ½ Σ log det Σ_imu - ½ log det(JᵀJ)``
+    at the maximum a posteriori ``x*`` (``E``: the graph's error, ``J``: its whitened Jacobian there).
+
+    Built from ``setup["keyframes"]`` alone (the factors the benchmark streams), so the held-out fixes never
+    enter; solved in-process with incremental iSAM2 (QR, relinearised to convergence per chunk, as the session
+    settles a batch) and a final Levenberg-Marquardt."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spl
+    from gtsam.symbol_shorthand import B, V, X
+
+    keyframes = setup["keyframes"]
+    prior = keyframes[0][0]
+    first = int(prior["key"].split("/")[1])
+    params = ImuParams(**keyframes[1][0]["params"])
+    stamps = {first: float(prior["stamp"])}
+    bias0 = imu_core.initial_bias(params)
+    nav = gtsam.NavState(gtsam.Pose3(gtsam.Rot3.Quaternion(*prior["pose"]["q_wxyz"]), prior["pose"]["t"]),
+                         np.asarray(keyframes[1][0]["from_velocity"], dtype=float))
+    bias = bias0
+    isam_params = gtsam.ISAM2Params()
+    isam_params.setFactorization("QR")
+    isam = gtsam.ISAM2(isam_params)
+    graph, log_det_imu = gtsam.NonlinearFactorGraph(), 0.0
+    chunks = [keyframes[:setup["first_post"]]] + [keyframes[n:n + 50] for n in range(setup["first_post"],
+                                                                                     len(keyframes), 50)]
+    for chunk in chunks:
+        new, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for batch in chunk:
+            for f in batch:
+                if f["type"] == "prior":
+                    pose = nav.pose()
+                    new.add(gtsam.PriorFactorPose3(X(first), pose, _sigmas_noise(f)))
+                    new.add(gtsam.PriorFactorPoint3(V(first), nav.velocity(), gtsam.noiseModel.Isotropic.Sigma(
+                        3, keyframes[1][0]["from_velocity_sigma"])))
+                    new.add(gtsam.PriorFactorConstantBias(B(first), bias0, imu_core.bias_prior_noise(params)))
+                    values.insert(X(first), pose)
+                    values.insert(V(first), nav.velocity())
+                    values.insert(B(first), bias)
+                elif f["type"] == "imu":
+                    a, b = (int(f[k].split("/")[1]) for k in ("from", "to"))
+                    stamps[b] = float(f["to_stamp"])
+                    acc, gyro, dt = imu_core.resample(np.asarray(f["samples"], dtype=float), stamps[a], stamps[b],
+                                                      params)
+                    pim = imu_core.preintegrate(params, acc, gyro, dt)
+                    log_det_imu += float(np.linalg.slogdet(pim.preintMeasCov())[1])
+                    new.add(gtsam.CombinedImuFactor(X(a), V(a), X(b), V(b), B(a), B(b), pim))
+                    nav = pim.predict(nav, bias)
+                    values.insert(X(b), nav.pose())
+                    values.insert(V(b), nav.velocity())
+                    values.insert(B(b), bias)
+                else:
+                    key = int(f["key"].split("/")[1])
+                    new.add(gtsam.GPSFactor(X(key), np.asarray(f["position"], dtype=float), _sigmas_noise(f)))
+        graph.push_back(new)
+        isam.update(new, values)
+        for _ in range(10):
+            if isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None,
+                           True).getVariablesRelinearized() == 0:
+                break
+        estimate = isam.calculateEstimate()
+        last = max(stamps)
+        nav = gtsam.NavState(estimate.atPose3(X(last)), estimate.atPoint3(V(last)))
+        bias = estimate.atConstantBias(B(last))
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(100)
+    lm.setRelativeErrorTol(1e-7)
+    lm.setLinearSolverType("MULTIFRONTAL_QR")
+    estimate = gtsam.LevenbergMarquardtOptimizer(graph, isam.calculateEstimate(), lm).optimize()
+    triplets = graph.linearize(estimate).sparseJacobian_()  # 1-based (row, column, value); last column is b
+    J = sp.csc_matrix((triplets[2], (triplets[0].astype(int) - 1, triplets[1].astype(int) - 1)))[:, :-1]
+    lu = spl.splu((J.T @ J).tocsc(), permc_spec="COLAMD")
+    log_det_info = float(np.sum(np.log(np.abs(lu.U.diagonal()))))
+    error = float(graph.error(estimate))
+    return {"log_evidence": -error - 0.5 * log_det_imu - 0.5 * log_det_info, "error": error}
+
+
+def bias_walk_evidence(scales: list[float]) -> list[dict]:
+    """``kitti_log_evidence`` for each bias random-walk factor (the selection of ``KITTI_BIAS_WALK_SCALE``)."""
+    rows = []
+    for scale in scales:
+        row = kitti_log_evidence(kitti_setup(bias_walk_scale=scale))
+        rows.append({"bias_walk_scale": scale, **row})
+    return rows
 
 
 # ------------------------------------------------------------------------------------------- euroc
@@ -301,7 +406,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="streams timed; samples_per_s uses their median")
     parser.add_argument("--noise-scale", type=float, default=EUROC_NOISE_SCALE,
                         help="euroc: multiply sensor.yaml's noise densities and random walks by this")
+    parser.add_argument("--bias-walk-evidence", type=str, metavar="S1,S2,...",
+                        help="kitti: print the log-evidence of these bias random-walk factors instead of a run "
+                             "(in-process; the held-out fixes are not used)")
     args = parser.parse_args(argv)
+    if args.bias_walk_evidence is not None:
+        if args.dataset != "kitti":
+            parser.error("--bias-walk-evidence applies to --dataset kitti")
+        rows = bias_walk_evidence([float(x) for x in args.bias_walk_evidence.split(",")])
+        best = max(rows, key=lambda r: r["log_evidence"])
+        text = json.dumps({"rows": rows, "best": best["bias_walk_scale"]}, indent=2)
+        sys.stdout.write(text + "\n")
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(text + "\n")
+        return 0
     row = run(args.dataset, args.keyframes_per_post, args.seed, args.noise_scale, args.repeat)
     if args.dataset == "euroc":
         row["noise_scale"] = args.noise_scale
