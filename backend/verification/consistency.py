@@ -121,6 +121,8 @@ class MarginalView(SessionView, Protocol):
 
     def predicted_pose(self, gtsam_key: int) -> gtsam.Pose3 | None: ...
 
+    def estimate(self) -> gtsam.Values: ...
+
     def relative_factors(self, start: int = 0) -> tuple[int, list[gtsam.BetweenFactorPose3]]: ...
 
 
@@ -209,7 +211,8 @@ class ConsistencyVerifier(Verifier):
         changes: list[Decision] = []
         full = self._reviews % self.config.full_check_every == 0
         if full:
-            self._paths.refresh(self._pose)
+            values = self._view.estimate()  # one solve for every pose, not one per pose
+            self._paths.refresh(values.atPose3)
         if self._pending:
             changes += self._judge_pending()
         changes += self._fit_check(full)

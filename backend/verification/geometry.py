@@ -162,23 +162,60 @@ class PathCovariance:
             if edge >= 0:
                 self._P[node] = self._P[int(self._u[edge])] + self._C[edge]
 
-    def _graph(self) -> csr_matrix:
-        n, m = len(self._keys), self._n_edges
-        if self._csr is None or self._csr[:2] != (self.version, n):
+    def _graph(self, nodes: int | None = None) -> csr_matrix:
+        """The graph Dijkstra searches, rebuilt when a path between existing nodes may change (``version``) or
+        when ``nodes`` asks for more nodes than it holds. Nodes added since (a batch's new poses) are reached along
+        their chains (:meth:`_anchor`), so a stream of odometry does not rebuild it."""
+        m = self._n_edges
+        if self._csr is None or self._csr[0] != self.version or (nodes is not None and nodes > self._csr[1]):
+            n = len(self._keys)
             on = self._on[:m]
             self._csr = (self.version, n, csr_matrix((self._w[:m][on], (self._u[:m][on], self._v[:m][on])),
                                                      shape=(n, n)))
         return self._csr[2]
 
+    def _built(self) -> int:
+        self._graph()
+        return self._csr[1]
+
     def _tree(self, source: int) -> tuple[np.ndarray, np.ndarray]:
-        if self._trees_key != (self.version, len(self._keys)):
+        graph = self._graph(source + 1)
+        key = (self.version, self._csr[1])
+        if self._trees_key != key:
             self._trees = {}
-            self._trees_key = (self.version, len(self._keys))
+            self._trees_key = key
         tree = self._trees.get(source)
         if tree is None:
-            dist, pred = dijkstra(self._graph(), directed=False, indices=source, return_predecessors=True)
+            dist, pred = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
             tree = self._trees[source] = (dist, pred.tolist())
         return tree
+
+    def _anchor(self, node: int, built: int) -> tuple[int, list[int]] | None:
+        """The nearest node the graph holds on ``node``'s chain and the chain's factors up to it (None if the
+        chain starts after the graph was built)."""
+        edges = []
+        while node >= built:
+            edge = self._parent_edge[node]
+            if edge < 0:
+                return None
+            edges.append(edge)
+            node = int(self._u[edge])
+        return node, edges
+
+    def _edges(self, a: int, b: int) -> list[int] | None:
+        """The factors of the lightest path between nodes ``a`` and ``b`` (None if none)."""
+        built = self._built()
+        ends = self._anchor(a, built), self._anchor(b, built)
+        if ends[0] is None or ends[1] is None:
+            self._graph(max(a, b) + 1)  # a node off every chain: search the whole graph
+            steps = self._path(a, b)
+            return None if steps is None else [e for e, _ in steps]
+        (qa, ea), (qb, eb) = ends
+        if qa == qb and (ea or eb):  # one chain: the fresh ends meet on it (or at its anchor)
+            common = set(ea) & set(eb)
+            return [e for e in ea + eb if e not in common]
+        steps = self._path(qa, qb)
+        return None if steps is None else ea + [e for e, _ in steps] + eb
 
     def _path(self, a: int, b: int, tree: tuple[np.ndarray, list] | None = None,
               pair: dict[tuple[int, int], int] | None = None) -> list[tuple[int, int]] | None:
@@ -200,7 +237,7 @@ class PathCovariance:
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
             return []
-        return [e for e, _ in self._path(a, b) or []]
+        return self._edges(a, b) or []
 
     def _masked_tree(self, b: int, hidden: tuple[int, ...]) -> tuple[tuple[np.ndarray, list], dict]:
         """Shortest-path tree to ``b`` in the graph without the factors ``hidden`` (cached per hidden set)."""
@@ -234,12 +271,12 @@ class PathCovariance:
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
             return None
-        steps = self._path(a, b)
-        if steps is None:
+        edges = self._edges(a, b)
+        if edges is None:
             return None
-        if not steps:
+        if not edges:
             return np.zeros((6, 6))
-        return self._C[[e for e, _ in steps]].sum(axis=0)
+        return self._C[edges].sum(axis=0)
 
     def measured(self, key_a: int, key_b: int, without: Collection[int] = ()
                  ) -> tuple[gtsam.Pose3, np.ndarray] | None:
