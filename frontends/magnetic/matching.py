@@ -156,8 +156,11 @@ class SignatureMap:
 
     def query(self, robot: str, distance_m: float, xy: np.ndarray, var_m2: float) -> tuple[list[Match], QueryStats]:
         """The best distinctive matches of ``robot``'s last ``query_m`` metres ending at ``distance_m`` walked,
-        for a query keyframe estimated at ``xy`` (m) with largest position variance ``var_m2`` (m²)."""
-        start = time.perf_counter()
+        for a query keyframe estimated at ``xy`` (m) with largest position variance ``var_m2`` (m²).
+
+        ``stats.ms`` is the search's CPU time on this thread, not wall time: on a shared machine other processes'
+        load would otherwise decide whether the map-size scaling looks flat."""
+        start = time.thread_time()
         stats = QueryStats()
         cfg = self.config
         track = self.tracks[robot]
@@ -168,11 +171,11 @@ class SignatureMap:
             return [], stats
         query = _centred(track.signature.values[end - n + 1:end + 1])
         if query[:, 0].std() < cfg.min_query_std_ut:
-            stats.ms = 1e3 * (time.perf_counter() - start)
+            stats.ms = 1e3 * (time.thread_time() - start)
             return [], stats
         blocks = self._candidates(robot, distance_m, np.asarray(xy, dtype=float)[:2], var_m2, n, stats)
         if not blocks:
-            stats.ms = 1e3 * (time.perf_counter() - start)
+            stats.ms = 1e3 * (time.thread_time() - start)
             return [], stats
         window = max(1, int(round(cfg.band_fraction * n)))
         upper, lower = keogh_envelope(query, window)
@@ -182,7 +185,7 @@ class SignatureMap:
         bounds = lb_keogh(windows, upper, lower)
         stats.candidates = len(bounds)
         matches = self._search(query, windows, meta, bounds, window, n, names, stats)
-        stats.ms = 1e3 * (time.perf_counter() - start)
+        stats.ms = 1e3 * (time.thread_time() - start)
         return matches, stats
 
     def _candidates(self, robot: str, distance_m: float, xy: np.ndarray, var_m2: float, n: int,
@@ -199,7 +202,7 @@ class SignatureMap:
             cells = [self._grid.get((cx, cy), ()) for cx in range(lo[0], hi[0] + 1) for cy in range(lo[1], hi[1] + 1)]
         else:  # a gate wider than the map: every occupied cell
             cells = list(self._grid.values())
-        gate_start = time.perf_counter()
+        gate_start = time.thread_time()
         qx, qy = float(xy[0]), float(xy[1])
         inside: list[tuple[float, str, int]] = []
         for cell in cells:
@@ -217,7 +220,7 @@ class SignatureMap:
         gated: dict[str, list[int]] = defaultdict(list)
         for _, name, k in inside[:cfg.max_keyframes]:
             gated[name].append(k)
-        stats.gate_ms = 1e3 * (time.perf_counter() - gate_start)
+        stats.gate_ms = 1e3 * (time.thread_time() - gate_start)
         names = list(self.tracks)
         rows = []  # [track id, local end, global end, length, reverse, ratio]
         for name, kfs in gated.items():
