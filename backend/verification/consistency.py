@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal, Protocol
 
 import gtsam
@@ -78,6 +79,9 @@ class ConsistencyConfig(BaseModel):
                                      "likelihood ratio of e^(margin/2)) is refuted.")
     calibrate: bool = Field(default=True, description="Scale every χ² test by the variance factor σ0² estimated "
                             "from the innovations of accepted closures (stated covariances are often pessimistic).")
+    calibration_quantile: float = Field(default=0.9, gt=0, lt=1, description="σ0² matches this quantile of the "
+                                        "accepted innovations to χ²'s: above the median, since path bounds make "
+                                        "their tail heavier than χ²'s (manhattan: q0.99/q0.5 = 21 against 4.8).")
     calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
     calibration_window: int = Field(default=500, ge=1, description="σ0² is the median over this many of the most "
                                     "recently accepted closures.")
@@ -283,15 +287,16 @@ class ConsistencyVerifier(Verifier):
         return e, S, raw / self.variance_factor
 
     def _calibrate(self, entry: _Entry) -> None:
-        """σ0²: the median of accepted innovations over χ²'s median. Innovations of true closures on a graph
-        whose covariances are k times too large are k times too small (intel: 1/50), so an uncalibrated gate
-        passes a false closure that a calibrated one refuses."""
+        """σ0²: a quantile of accepted innovations over χ²'s (``calibration_quantile``). Innovations of true
+        closures on a graph whose covariances are k times too large are k times too small (intel: 1/50), so an
+        uncalibrated gate passes a false closure that a calibrated one refuses."""
         if not self.config.calibrate or not np.isfinite(entry.raw_d2):
             return
-        self._units.append(entry.raw_d2 / _CHI2_MEDIAN[entry.dof])
+        q = self.config.calibration_quantile
+        self._units.append(entry.raw_d2 / _chi2_quantile(q, entry.dof))
         if len(self._units) >= self.config.calibration_min_samples:
             window = self._units[-self.config.calibration_window:]
-            self.variance_factor = float(np.clip(np.median(window), self.config.min_variance_factor, 1.0))
+            self.variance_factor = float(np.clip(np.quantile(window, q), self.config.min_variance_factor, 1.0))
 
     def _marginal(self, key: int) -> np.ndarray:
         if key not in self._marginals:
@@ -562,7 +567,8 @@ class ConsistencyVerifier(Verifier):
         Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
         Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
         S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
-        d2 = _mahalanobis2(e, S) / self.variance_factor
+        # Not calibrated: the test neglects the estimate's own uncertainty along the cycle, so it is strict already.
+        d2 = _mahalanobis2(e, S)
         return d2 <= self.gate, d2
 
     def _max_clique(self, indices: list[int]) -> list[int]:
@@ -668,7 +674,10 @@ def _spread(items: list, n: int) -> list:
     return [items[int(round(k * (len(items) - 1) / (n - 1)))] for k in range(n)] if n > 1 else items[-1:]
 
 
-_CHI2_MEDIAN = {3: float(chi2.ppf(0.5, 3)), 6: float(chi2.ppf(0.5, 6))}
+@lru_cache(maxsize=16)
+def _chi2_quantile(q: float, dof: int) -> float:
+    return float(chi2.ppf(q, dof))
+
 
 
 def _dof(e: np.ndarray) -> int:
