@@ -25,6 +25,18 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
    χ²(6) quantile ``retract_probability`` no longer fits and is ``retracted``. A retracted closure is
    re-gated at each full check and re-admitted (``accepted``) if it fits again.
+6. Calibration: every χ² test but the pairwise one is taken over σ0², the variance factor of the stated
+   covariances, estimated from the innovations of accepted closures (``calibration_quantile``; clipped to
+   ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
+   false closures its data rules out. Before the first loop closes there is nothing to calibrate with.
+7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
+   later on a strong gate whose path runs through it lean on it. Groups are judged again against the
+   measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
+   closures, :meth:`PathCovariance.measured`), because a false group bends the estimate until it fits: a group
+   that fails, or that fits worse by ``hypothesis_margin`` than one it conflicts with, is retracted for good,
+   and what leaned on it or was rejected while it stood is judged again. A candidate the estimate refuses only
+   because of a group waits to compete with it. Groups that stand ``confirm_after`` reviews once σ0² is known
+   are confirmed.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -154,6 +166,7 @@ class ConsistencyVerifier(Verifier):
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
         self._groups: dict[int, tuple[int, list[int]]] = {}  # provisional: id -> (review accepted, members)
         self._groups_changed = False
+        self._next_group = 0
         self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
         self.variance_factor = 1.0
 
@@ -408,7 +421,7 @@ class ConsistencyVerifier(Verifier):
             group = self._entries[i].group
             if group is not None and group in self._groups:
                 return group
-        group = len(self._entries) + self._reviews * 1_000_003  # unique, deterministic
+        group = self._next_group = self._next_group + 1
         self._groups[group] = (self._reviews, [])
         return group
 
