@@ -37,3 +37,21 @@ def test_in_memory_keeps_nothing(tmp_path):
         client.post("/v1/sessions/default/factors", json={"factors": square_loop()})
         assert client.get("/v1/sessions/default").json()["durable"] is False
     assert not any(tmp_path.iterdir())
+
+
+def test_restart_keeps_the_consistency_verifier_and_its_decisions(tmp_path):
+    settings = make_settings(tmp_path)
+    config = {"verifier": {"name": "consistency"}}
+    wrong = loop_closure("r/5", "r/1", 9.0, id="wrong")  # odometry says r/1 is 4 m behind r/5
+    with open_client(settings) as client:
+        assert client.post("/v1/sessions", json={"name": "gated", "config": config}).status_code == 201
+        reply = client.post("/v1/sessions/gated/factors", json={"factors": square_loop("r", 6) + [wrong]})
+        assert reply.status_code == 200, reply.text
+        before = client.get("/v1/sessions/gated/trajectory").json()
+        decisions = without_wall_time(client.get("/v1/sessions/gated/loop-closures").json())
+    assert {d["id"]: d["status"] for d in decisions}["wrong"] == "rejected"
+    with open_client(settings) as client:
+        info = client.get("/v1/sessions/gated").json()
+        assert info["verifier"] == "consistency" and info["config"]["verifier"]["name"] == "consistency"
+        assert client.get("/v1/sessions/gated/trajectory").json() == before
+        assert without_wall_time(client.get("/v1/sessions/gated/loop-closures").json()) == decisions
