@@ -55,7 +55,7 @@ from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
-from backend.verification.geometry import PathCovariance
+from backend.verification.geometry import PathCovariance, relative_covariance
 from backend.verification.robust import KernelName, make_kernel
 
 
@@ -275,17 +275,16 @@ class ConsistencyVerifier(Verifier):
         mode = "joint" if exact else self.config.covariance
         S = None
         if mode == "path":
-            Ad = T_b.inverse().AdjointMap()
             W = self._paths.chain_world(c.key_from, c.key_to)
             if W is not None:  # the odometry chain's bound, O(1): enough to refuse most false candidates
-                S = Hb @ Ad @ W @ Ad.T @ Hb.T + entry.R
+                S = Hb @ relative_covariance(W, T_b) @ Hb.T + entry.R
                 raw = _mahalanobis2(e, S)
                 if raw / self.variance_factor > self.gate:
                     entry.raw_d2, entry.dof = raw, _dof(e)
                     return e, S, raw / self.variance_factor
             W = self._paths.world(c.key_from, c.key_to)
             if W is not None:
-                S = Hb @ Ad @ W @ Ad.T @ Hb.T + entry.R
+                S = Hb @ relative_covariance(W, T_b) @ Hb.T + entry.R
         if S is None and mode == "joint" and self._view.predicted_pose(c.key_from) is None and \
                 self._view.predicted_pose(c.key_to) is None:
             P = self._view.joint_marginal_covariance(c.key_from, c.key_to)
@@ -535,8 +534,7 @@ class ConsistencyVerifier(Verifier):
         c = entry.candidate
         e = gtsam.Pose3.Logmap(c.T_from_to.between(h))
         Jinv = gtsam.Pose3.LogmapDerivative(e)
-        Ad = self._pose(c.key_to).inverse().AdjointMap()
-        S = Jinv @ Ad @ W @ Ad.T @ Jinv.T + entry.R
+        S = Jinv @ relative_covariance(W, self._pose(c.key_to)) @ Jinv.T + entry.R
         return _mahalanobis2(e, S) / self.variance_factor
 
     def _requeue_rejected(self, since: int) -> None:

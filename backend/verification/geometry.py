@@ -31,6 +31,12 @@ def world_covariance(T_v: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
     return Ad @ cov @ Ad.T
 
 
+def relative_covariance(W: np.ndarray, T_b: gtsam.Pose3) -> np.ndarray:
+    """A path's world-frame ``W`` as the covariance of ``T_a⁻¹T_b`` (right perturbation at b)."""
+    Ad = T_b.inverse().AdjointMap()
+    return Ad @ W @ Ad.T
+
+
 class PathCovariance:
     """Relative factors (odometry, accepted closures) as an undirected graph with world-frame covariances."""
 
@@ -299,7 +305,4 @@ class PathCovariance:
     def relative(self, key_a: int, key_b: int, T_b: gtsam.Pose3) -> np.ndarray | None:
         """Upper bound on the covariance of ``T_a⁻¹T_b`` (right perturbation at b); None without a path."""
         W = self.world(key_a, key_b)
-        if W is None:
-            return None
-        Ad = T_b.inverse().AdjointMap()
-        return Ad @ W @ Ad.T
+        return None if W is None else relative_covariance(W, T_b)
