@@ -7,12 +7,10 @@
   keyframe at every GPS epoch from the second on, raw IMU between consecutive keyframes, every 10th fix a
   position factor (variance 0.07 m²), the first keyframe anchored at its GPS fix with identity rotation (the
   example leaves rotation free: here σ = 10 rad, the wire needs an SPD covariance), zero first velocity with
-  σ = 1000 m/s, bias prior σ = 0.1 m/s² / 5e-5 rad/s, the example's noise figures from the metadata file. The
-  metadata's bias sigmas are per-sample figures whose conversion to the combined factor's random-walk densities
-  is not fixed by the file (the example itself widens its bias between-factors with the *cumulative* sample
-  count, so its bias noise grows over the drive): the densities are ``KITTI_BIAS_WALK_SCALE · σ/dt``, one
-  factor chosen by maximum marginal likelihood (``--bias-walk-evidence``, from the IMU data and the used fixes
-  only; the held-out fixes play no part in it).
+  σ = 1000 m/s, bias prior σ = 0.1 m/s² / 5e-5 rad/s. The IMU noise figures are the metadata file's times
+  ``KITTI_NOISE_SCALES`` (white-noise densities as given, bias random walks from the per-sample bias sigmas as
+  ``σ/dt``): four multipliers chosen by two-fold cross-validation among the *used* fixes (``--noise-cv``: every
+  other used fix left out in turn and predicted by the rest; the held-out fixes play no part in it).
   The first POST carries the first 2·10+1 keyframes, as the example's first update does. Scored at the fixes not
   used (held out) and at the used ones.
 - ``euroc``: V1_01 (200 Hz IMU, Vicon ground truth): keyframes at 5 Hz on ground-truth stamps, the first one
@@ -55,14 +53,25 @@ EUROC = catalogue.shared_datasets_root() / "euroc_v101"  # POSEGRAPHD_DATASETS, 
 #: orientation error): x1 5.39 cm / 1.14 deg, x2 4.41 / 1.09, x3 4.16 / 1.31, x5 4.14 / 1.72, x10 4.49 / 2.11;
 #: x2 over seeds 1-3: 4.21-4.52 cm, 0.37-0.71 deg.
 EUROC_NOISE_SCALE = 2.0
-#: KITTI: the bias random-walk densities are this times the metadata's per-sample bias sigmas over dt, for
-#: accelerometer and gyroscope alike (the file's ratio kept; the unknown is the one conversion factor). Chosen by
-#: type-II maximum likelihood: the Laplace-approximated log-evidence of the IMU data and the *used* fixes
-#: (``--bias-walk-evidence``; the held-out fixes are never read), measured here: x0.1 (σ/√dt) -3851, x0.5 -832,
-#: x1 -641.0, x1.2 -628.2, x1.3 -625.7, x1.4 -624.8, x1.5 -625.2, x1.6 -626.3, x2 -636.0, x3 -668.7. The
-#: maximum, ~14 σ/√dt, is about the time-average of the example's own sqrt(cumulative count) widening (14.4).
-#: Leave-one-out prediction of the used fixes is flat for factors 1-10 (2.28-2.30 m mean) and picks nothing.
-KITTI_BIAS_WALK_SCALE = 1.4
+#: KITTI: multipliers of the metadata's noise figures (its white-noise densities; its per-sample bias sigmas
+#: over dt for the random walks). The file's figures, like EuRoC's, are not the errors the IMU makes on the
+#: moving car (bumps, vibration, the equivalent-IMU conversion), so they are fitted; those errors are neither
+#: white nor a random walk, so the criterion is prediction rather than marginal likelihood: two-fold
+#: cross-validation among the *used* fixes (every other one left out in turn, predicted from the IMU and the
+#: rest; mean error of the left-out fixes, ``kitti_cv``), minimised by ``--noise-cv``: coordinate descent in
+#: steps of 2 and √2 per figure from the earlier evidence choice (metadata densities, both walks 1.4 σ/dt).
+#: Measured here (CV mean / max of the 46 left-out used fixes): start 3.464 / 13.37 m; gyroscope noise x22.6
+#: 2.926 / 9.30; accelerometer walk x0.354 (1.4 -> 0.495 σ/dt) 2.628; accelerometer noise x5.66 2.617 / 7.45
+#: (that direction is nearly flat: x0.25-x5.66 all 2.617-2.628); gyroscope walk: no step improves. The
+#: held-out fixes are never read. For comparison, the
+#: Laplace log-evidence (``kitti_log_evidence``) rises from -624.8 to -587.0 with this choice, but its own
+#: maximum over these figures and the GPS variance (gyroscope noise x28, accelerometer noise x2.8, accelerometer
+#: walk x0.18, gyroscope walk -> 0, GPS variance x2.8) predicts the left-out fixes worse (CV mean 3.33 m).
+KITTI_NOISE_SCALES = {"accel_noise_density": 2**2.5, "gyro_noise_density": 2**4.5,
+                      "accel_bias_random_walk": 1.4 * 2**-1.5, "gyro_bias_random_walk": 1.4}
+#: The earlier choice (maximum evidence over one factor on both walks): the starting point of ``--noise-cv``.
+KITTI_EVIDENCE_SCALES = {"accel_noise_density": 1.0, "gyro_noise_density": 1.0,
+                         "accel_bias_random_walk": 1.4, "gyro_bias_random_walk": 1.4}
 
 
 def _key(i: int) -> str:
@@ -85,7 +94,9 @@ def _rows(array: np.ndarray) -> list[list[float]]:
 
 
 # ------------------------------------------------------------------------------------------- kitti
-def kitti_setup(skip: int = 10, bias_walk_scale: float = KITTI_BIAS_WALK_SCALE) -> dict:
+def kitti_setup(skip: int = 10, noise_scales: dict[str, float] | None = None) -> dict:
+    """The KITTI stream; ``noise_scales`` (default ``KITTI_NOISE_SCALES``) multiply the metadata's noise figures."""
+    scales = {**KITTI_NOISE_SCALES, **(noise_scales or {})}
     meta_file = gtsam.findExampleDataFile("KittiEquivBiasedImu_metadata.txt")
     meta = [float(x) for x in Path(meta_file).read_text().splitlines()[1].split()]
     (_, _, _, _, _, _, acc_sigma, gyro_sigma, integration_sigma, acc_bias_sigma, gyro_bias_sigma, avg_dt) = meta
@@ -93,10 +104,11 @@ def kitti_setup(skip: int = 10, bias_walk_scale: float = KITTI_BIAS_WALK_SCALE) 
     imu = np.column_stack((raw[:, 0], raw[:, 2:8]))  # [t, a, w]; the file's dt column is implied by t
     gps = np.loadtxt(gtsam.findExampleDataFile("KittiGps_converted.txt"), delimiter=",", skiprows=1)
     params = {
-        "accel_noise_density": acc_sigma, "gyro_noise_density": gyro_sigma,
+        "accel_noise_density": float(scales["accel_noise_density"] * acc_sigma),
+        "gyro_noise_density": float(scales["gyro_noise_density"] * gyro_sigma),
         "integration_sigma": max(integration_sigma, 1e-8),
-        "accel_bias_random_walk": float(bias_walk_scale * acc_bias_sigma / avg_dt),
-        "gyro_bias_random_walk": float(bias_walk_scale * gyro_bias_sigma / avg_dt),
+        "accel_bias_random_walk": float(scales["accel_bias_random_walk"] * acc_bias_sigma / avg_dt),
+        "gyro_bias_random_walk": float(scales["gyro_bias_random_walk"] * gyro_bias_sigma / avg_dt),
         "gravity": [0.0, 0.0, -9.8], "initial_bias": [0.0] * 6,
         "bias_prior_sigmas": [0.1] * 3 + [5e-5] * 3, "max_sample_gap_s": 0.05,
     }
@@ -145,16 +157,14 @@ def _sigmas_noise(factor: dict) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(factor["sigmas"], dtype=float))
 
 
-def kitti_log_evidence(setup: dict) -> dict:
-    """Laplace-approximated log marginal likelihood of the IMU data and the used fixes under ``setup``'s IMU
-    parameters, up to a constant that does not depend on them: ``-E(x*) - ½ Σ log det Σ_imu - ½ log det(JᵀJ)``
-    at the maximum a posteriori ``x*`` (``E``: the graph's error, ``J``: its whitened Jacobian there).
+def _kitti_solve(setup: dict, drop: frozenset[int] = frozenset()) -> tuple[gtsam.NonlinearFactorGraph,
+                                                                         gtsam.Values, float]:
+    """``(graph, MAP estimate, Σ log det Σ_imu)`` of ``setup["keyframes"]`` without the position factors of the
+    keyframes in ``drop``, solved in-process.
 
-    Built from ``setup["keyframes"]`` alone (the factors the benchmark streams), so the held-out fixes never
-    enter; solved in-process with incremental iSAM2 (QR, relinearised to convergence per chunk, as the session
-    settles a batch) and a final Levenberg-Marquardt."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spl
+    Built from the streamed factors alone, so the held-out fixes never enter; solved with incremental iSAM2 (QR,
+    relinearised to convergence per chunk, as the session settles a batch) and a final Levenberg-Marquardt, as
+    the service's ``refine`` ends."""
     from gtsam.symbol_shorthand import B, V, X
 
     keyframes = setup["keyframes"]
@@ -197,7 +207,7 @@ def kitti_log_evidence(setup: dict) -> dict:
                     values.insert(X(b), nav.pose())
                     values.insert(V(b), nav.velocity())
                     values.insert(B(b), bias)
-                else:
+                elif int(f["key"].split("/")[1]) not in drop:
                     key = int(f["key"].split("/")[1])
                     new.add(gtsam.GPSFactor(X(key), np.asarray(f["position"], dtype=float), _sigmas_noise(f)))
         graph.push_back(new)
@@ -215,6 +225,17 @@ def kitti_log_evidence(setup: dict) -> dict:
     lm.setRelativeErrorTol(1e-7)
     lm.setLinearSolverType("MULTIFRONTAL_QR")
     estimate = gtsam.LevenbergMarquardtOptimizer(graph, isam.calculateEstimate(), lm).optimize()
+    return graph, estimate, log_det_imu
+
+
+def kitti_log_evidence(setup: dict) -> dict:
+    """Laplace-approximated log marginal likelihood of the IMU data and the used fixes under ``setup``'s IMU
+    parameters, up to a constant that does not depend on them: ``-E(x*) - ½ Σ log det Σ_imu - ½ log det(JᵀJ)``
+    at the maximum a posteriori ``x*`` (``E``: the graph's error, ``J``: its whitened Jacobian there)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spl
+
+    graph, estimate, log_det_imu = _kitti_solve(setup)
     triplets = graph.linearize(estimate).sparseJacobian_()  # 1-based (row, column, value); last column is b
     J = sp.csc_matrix((triplets[2], (triplets[0].astype(int) - 1, triplets[1].astype(int) - 1)))[:, :-1]
     lu = spl.splu((J.T @ J).tocsc(), permc_spec="COLAMD")
@@ -223,13 +244,58 @@ def kitti_log_evidence(setup: dict) -> dict:
     return {"log_evidence": -error - 0.5 * log_det_imu - 0.5 * log_det_info, "error": error}
 
 
-def bias_walk_evidence(scales: list[float]) -> list[dict]:
-    """``kitti_log_evidence`` for each bias random-walk factor (the selection of ``KITTI_BIAS_WALK_SCALE``)."""
-    rows = []
-    for scale in scales:
-        row = kitti_log_evidence(kitti_setup(bias_walk_scale=scale))
-        rows.append({"bias_walk_scale": scale, **row})
-    return rows
+def kitti_cv(setup: dict) -> dict:
+    """Two-fold cross-validation among the used fixes: the even-numbered used fixes are left out and predicted by
+    the IMU and the odd-numbered ones, then the other way round; the errors are those of the left-out fixes.
+
+    Reads the GPS file only at the used fixes (the held-out ones play no part)."""
+    from gtsam.symbol_shorthand import X
+
+    used = list(setup["used"])
+    errors = []
+    for fold in (used[0::2], used[1::2]):
+        _, estimate, _ = _kitti_solve(setup, drop=frozenset(fold))
+        errors += [float(np.linalg.norm(estimate.atPose3(X(i)).translation() - setup["gps"][i, 1:4])) for i in fold]
+    e = np.asarray(errors)
+    return {"cv_mean_m": float(e.mean()), "cv_max_m": float(e.max()), "left_out": len(e)}
+
+
+def noise_cv_search(start: dict[str, float] | None = None, steps: tuple[float, ...] = (1.0, 0.5),
+                    log=None) -> dict:
+    """Coordinate descent of ``kitti_cv``'s mean over the four noise multipliers, in log2 steps of ``steps``
+    from ``start`` (default ``KITTI_EVIDENCE_SCALES``): along each figure in turn, move while the CV mean
+    improves; sweep again until a sweep moves nothing. Returns the path and the minimum."""
+    names = ("gyro_noise_density", "accel_noise_density", "accel_bias_random_walk", "gyro_bias_random_walk")
+    x = {k: float(np.log2(v)) for k, v in (start or KITTI_EVIDENCE_SCALES).items()}
+    cache: dict[tuple, dict] = {}
+
+    def cv_at(point: dict[str, float]) -> dict:
+        key = tuple(round(point[k], 6) for k in names)
+        if key not in cache:
+            cache[key] = kitti_cv(kitti_setup(noise_scales={k: 2.0**v for k, v in point.items()}))
+        return cache[key]
+
+    best = cv_at(x)
+    path = [{"scales": {k: 2.0**v for k, v in x.items()}, **best}]
+    for _ in range(10):
+        moved = False
+        for name in names:
+            for step in steps:
+                improved = True
+                while improved:
+                    improved = False
+                    for sign in (+1.0, -1.0):
+                        trial = {**x, name: x[name] + sign * step}
+                        row = cv_at(trial)
+                        if row["cv_mean_m"] < best["cv_mean_m"] - 1e-4:
+                            x, best, improved, moved = trial, row, True, True
+                            path.append({"scales": {k: 2.0**v for k, v in x.items()}, **best})
+                            if log is not None:
+                                log(path[-1])
+                            break
+        if not moved:
+            break
+    return {"path": path, "best": path[-1], "evaluations": len(cache)}
 
 
 # ------------------------------------------------------------------------------------------- euroc
@@ -406,16 +472,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="streams timed; samples_per_s uses their median")
     parser.add_argument("--noise-scale", type=float, default=EUROC_NOISE_SCALE,
                         help="euroc: multiply sensor.yaml's noise densities and random walks by this")
-    parser.add_argument("--bias-walk-evidence", type=str, metavar="S1,S2,...",
-                        help="kitti: print the log-evidence of these bias random-walk factors instead of a run "
-                             "(in-process; the held-out fixes are not used)")
+    parser.add_argument("--noise-cv", action="store_true",
+                        help="kitti: search the noise multipliers by cross-validation among the used fixes and print "
+                             "the path instead of a run (in-process; the held-out fixes are not used)")
     args = parser.parse_args(argv)
-    if args.bias_walk_evidence is not None:
+    if args.noise_cv:
         if args.dataset != "kitti":
-            parser.error("--bias-walk-evidence applies to --dataset kitti")
-        rows = bias_walk_evidence([float(x) for x in args.bias_walk_evidence.split(",")])
-        best = max(rows, key=lambda r: r["log_evidence"])
-        text = json.dumps({"rows": rows, "best": best["bias_walk_scale"]}, indent=2)
+            parser.error("--noise-cv applies to --dataset kitti")
+        result = noise_cv_search(log=lambda row: sys.stderr.write(json.dumps(row) + "\n"))
+        for end in ("start", "best"):
+            row = result["path"][0] if end == "start" else result["best"]
+            row["log_evidence"] = kitti_log_evidence(kitti_setup(noise_scales=row["scales"]))["log_evidence"]
+        text = json.dumps(result, indent=2)
         sys.stdout.write(text + "\n")
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
