@@ -760,7 +760,7 @@ class Session:
             self._apply_review(changes)
 
     def _apply_review(self, changes: list[Decision]) -> None:
-        by_index = {r.index: r for r in self._records if r.candidate is not None}
+        by_index = {d.candidate.index: self._records[d.candidate.index] for d in changes}  # records[i].index == i
         factors = gtsam.NonlinearFactorGraph()
         added: list[FactorRecord] = []
         removed: list[FactorRecord] = []

@@ -65,7 +65,10 @@ class PathCovariance:
         self._csr: tuple[int, int, csr_matrix] | None = None
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trees_key: tuple[int, int] = (-1, -1)
-        self._masked: tuple[tuple, csr_matrix, dict[tuple[int, int], int], dict[int, tuple]] | None = None
+        # Graphs without some factors, per hidden set, for the current (version, nodes): a group check alternates
+        # between several hidden sets (all groups; each group's own) within one version.
+        self._masked_key: tuple[int, int] | None = None
+        self._masked: dict[tuple[int, ...], tuple[csr_matrix, dict[tuple[int, int], int], dict[int, tuple]]] = {}
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -247,8 +250,10 @@ class PathCovariance:
 
     def _masked_tree(self, b: int, hidden: tuple[int, ...]) -> tuple[tuple[np.ndarray, list], dict]:
         """Shortest-path tree to ``b`` in the graph without the factors ``hidden`` (cached per hidden set)."""
-        key = (self.version, len(self._keys), hidden)
-        if self._masked is None or self._masked[0] != key:
+        key = (self.version, len(self._keys))
+        if self._masked_key != key:
+            self._masked_key, self._masked = key, {}
+        if hidden not in self._masked:
             m = self._n_edges
             on = self._on[:m].copy()
             pair: dict[tuple[int, int], int] = {}
@@ -264,8 +269,8 @@ class PathCovariance:
                     on[other] = True
                     pair[(u, v)] = pair[(v, u)] = other
             graph = csr_matrix((self._w[:m][on], (self._u[:m][on], self._v[:m][on])), shape=(len(self._keys),) * 2)
-            self._masked = (key, graph, {**self._pair, **pair} if pair else self._pair, {})
-        _, graph, pair, trees = self._masked
+            self._masked[hidden] = (graph, {**self._pair, **pair} if pair else self._pair, {})
+        graph, pair, trees = self._masked[hidden]
         tree = trees.get(b)
         if tree is None:
             dist, pred = dijkstra(graph, directed=False, indices=b, return_predecessors=True)
