@@ -36,7 +36,7 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    that fails, or that fits worse by ``hypothesis_margin`` than one it conflicts with, is retracted for good,
    and what leaned on it or was rejected while it stood is judged again. A candidate the estimate refuses only
    because of a group waits to compete with it. Groups that stand ``confirm_after`` reviews once σ0² is known
-   are confirmed.
+   are confirmed; those confirmed before σ0² settled (``settled_min_samples``) are judged once more when it has.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -95,7 +95,11 @@ class ConsistencyConfig(BaseModel):
                                         "accepted innovations to χ²'s: above the median, since path bounds make "
                                         "their tail heavier than χ²'s (manhattan: q0.99/q0.5 = 21 against 4.8).")
     calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
-    calibration_window: int = Field(default=500, ge=1, description="σ0² is the median over this many of the most "
+    settled_min_samples: int = Field(default=100, ge=1, description="Accepted closures σ0² must rest on to be "
+                                     "settled. Groups confirmed before are judged once more when it is: measured "
+                                     "on sphere2500 local-group 100 %, two false groups were confirmed while σ0² "
+                                     "read 0.98 (20 closures; it settles at 0.14) and stayed.")
+    calibration_window: int = Field(default=500, ge=1, description="σ0² is taken over this many of the most "
                                     "recently accepted closures.")
     min_variance_factor: float = Field(default=1e-3, gt=0, le=1, description="Floor of σ0² (its ceiling is 1: "
                                        "the gate never becomes looser than the stated covariances).")
@@ -168,6 +172,8 @@ class ConsistencyVerifier(Verifier):
         self._groups_changed = False
         self._next_group = 0
         self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
+        # groups confirmed before σ0² settled: id -> (review accepted, members, dependents), judged once more then
+        self._early: dict[int, tuple[int, list[int], list[int]]] = {}
         self.variance_factor = 1.0
 
     # ------------------------------------------------------------------------------------- interface
@@ -236,6 +242,8 @@ class ConsistencyVerifier(Verifier):
         if full or self._groups_changed:
             changes += self._check_groups(full)
             self._groups_changed = False
+        if full and self._early and self.settled:
+            changes += self._judge_early()
         if full:
             changes += self._readmit()
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
@@ -428,6 +436,11 @@ class ConsistencyVerifier(Verifier):
     def calibrated(self) -> bool:
         return not self.config.calibrate or len(self._units) >= self.config.calibration_min_samples
 
+    @property
+    def settled(self) -> bool:
+        """σ0² rests on ``settled_min_samples`` accepted closures (from 20, a quantile estimate is still rough)."""
+        return not self.config.calibrate or len(self._units) >= self.config.settled_min_samples
+
     def _dependent_group(self, entry: _Entry) -> int | None:
         """The provisional group on the lightest path between ``entry``'s poses, if any (its gate leaned on it)."""
         by_edge = {self._entries[i].edge: g for g, (_, members) in self._groups.items() for i in members
@@ -496,32 +509,61 @@ class ConsistencyVerifier(Verifier):
         changes: list[Decision] = []
         for group in sorted(refuted):
             since, members = self._groups.pop(group)
-            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
-            for e in live:
-                e.refuted = True
-                # accepted in this very review: it never reached the graph, so it is simply rejected
-                status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
-                changes.append(self._set(e, status, f"{_who(e.candidate)}: its group of {len(live)} is "
-                                         f"refuted by the measurements without provisional groups: median "
-                                         f"d²/σ0²={alone[group]:.1f} (best competing {min(alone.values()):.1f}, "
-                                         f"gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})"))
-                self._link(e, False)
-            for i in self._dependents.pop(group, []):  # they leaned on it: judged again, from the next review
-                e = self._entries[i]
-                if e.status is Status.ACCEPTED:
-                    e.leans, e.gated, e.reviews = None, None, 0
-                    changes.append(self._set(e, Status.PENDING, f"{_who(e.candidate)}: judged again: its gate "
-                                             "leaned on a group since refuted"))
-                    self._link(e, False)
-                    self._pending.append(i)
-            self._requeue_rejected(since)
+            why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
+                   f"competing {min(alone.values()):.1f}, gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})")
+            changes += self._refute(since, members, self._dependents.pop(group, []), why)
         if self.calibrated:  # old enough to have met its competitors: confirmed
             for group in [g for g in alone if g not in refuted and g not in conflicted and
                           self._groups[g][0] <= self._reviews - self.config.confirm_after]:
-                for i in self._groups.pop(group)[1]:
+                since, members = self._groups.pop(group)
+                for i in members:
                     self._entries[i].group = None
-                for i in self._dependents.pop(group, []):
+                dependents = self._dependents.pop(group, [])
+                for i in dependents:
                     self._entries[i].leans = None
+                if not self.settled:
+                    self._early[group] = (since, members, dependents)
+        return changes
+
+    def _refute(self, since: int, members: list[int], dependents: list[int], why: str) -> list[Decision]:
+        """Retract a group for good; what leaned on it, or was rejected while it stood, is judged again."""
+        changes: list[Decision] = []
+        live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+        for e in live:
+            e.refuted = True
+            # accepted in this very review: it never reached the graph, so it is simply rejected
+            status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
+            changes.append(self._set(e, status, f"{_who(e.candidate)}: its group of {len(live)} is {why}"))
+            self._link(e, False)
+        for i in dependents:  # they leaned on it: judged again, from the next review
+            e = self._entries[i]
+            if e.status is Status.ACCEPTED:
+                e.leans, e.gated, e.reviews = None, None, 0
+                changes.append(self._set(e, Status.PENDING, f"{_who(e.candidate)}: judged again: its gate "
+                                         "leaned on a group since refuted"))
+                self._link(e, False)
+                self._pending.append(i)
+        self._requeue_rejected(since)
+        return changes
+
+    def _judge_early(self) -> list[Decision]:
+        """Once σ0² has settled, judge the groups confirmed before it had once more, against the measurements
+        without any of them (nor the provisional groups): a false group that passed against a rough σ0² (0.98 on
+        sphere2500 where it settles at 0.14) fails there. Of these groups only those that fail are refuted."""
+        early, self._early = self._early, {}
+        hidden = self._provisional_edges() + [
+            self._entries[i].edge for (_, members, dependents) in early.values() for i in members + dependents
+            if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
+        changes: list[Decision] = []
+        for since, members, dependents in early.values():
+            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+            d2s = [d2 for d2 in (self._cycle_d2(e, hidden) for e in _spread(live, self.config.group_sample))
+                   if d2 is not None]
+            if d2s and float(np.median(d2s)) > self.gate:
+                why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
+                       f"median d²/σ0²={float(np.median(d2s)):.1f} > {self.gate:.1f} against the measurements "
+                       "without the groups confirmed before")
+                changes += self._refute(since, members, dependents, why)
         return changes
 
     def _cycle_d2(self, entry: _Entry, without: list[int]) -> float | None:

@@ -272,7 +272,7 @@ def test_session_config_chooses_the_verifier_and_a_checkpoint_restores_it_exactl
     for k, b in enumerate(batches):
         for s in (whole, restored):
             s.apply(parse_factors(b.factors))
-        if k == 47:  # mid-stream, with pending candidates and a calibrated variance factor in the verifier
+        if k == 47:  # mid-stream, with pending candidates (not yet calibrated: 20 closures in all)
             whole.checkpoint()
             restored.checkpoint()
             restored = Session.from_state(restored.export_state())
@@ -305,3 +305,21 @@ def test_variance_factor_calibrates_a_pessimistic_graph():
     stated = _run(batches, ConsistencyVerifier(ConsistencyConfig(calibration_min_samples=10, calibrate=False)))
     assert stated.verifier.variance_factor == 1.0
     assert _status(stated)["false-near"] == "accepted"
+
+
+def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
+    """sphere2500 (GTSAM's file), local-group 100 %, its first 700 poses: two false groups near the start are
+    confirmed while σ0² rests on 20 closures and reads 0.98; once it rests on 100 (0.14) they no longer fit the
+    measurements without them and are retracted. Judged only at confirmation, 25 of them stay (measured)."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("sphere2500")
+    batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
+    session = _run(batches[:700])
+    late = [d for d in session.decisions if "once σ0² settled" in d.reason]
+    assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
+    assert session.verifier.settled and not session.verifier._early
+    status = _status(session)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    trues = [v for k, v in status.items() if outliers.is_true(k)]
+    assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
