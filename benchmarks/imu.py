@@ -483,21 +483,22 @@ def main(argv: list[str] | None = None) -> int:
         for end in ("start", "best"):
             row = result["path"][0] if end == "start" else result["best"]
             row["log_evidence"] = kitti_log_evidence(kitti_setup(noise_scales=row["scales"]))["log_evidence"]
-        text = json.dumps(result, indent=2)
-        sys.stdout.write(text + "\n")
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n")
+        _emit(result, args.json)
         return 0
     row = run(args.dataset, args.keyframes_per_post, args.seed, args.noise_scale, args.repeat)
     if args.dataset == "euroc":
         row["noise_scale"] = args.noise_scale
-    text = json.dumps(row, indent=2)
-    sys.stdout.write(text + "\n")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    _emit(row, args.json)
     return 0
+
+
+def _emit(result: dict, path: Path | None) -> None:
+    """Print ``result`` as JSON, and write it to ``path`` if given."""
+    text = json.dumps(result, indent=2)
+    sys.stdout.write(text + "\n")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
 
 
 if __name__ == "__main__":

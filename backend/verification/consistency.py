@@ -494,13 +494,12 @@ class ConsistencyVerifier(Verifier):
         for group, (_, members) in self._groups.items():
             live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
             own = self._group_edges(group)
-            sample = _spread(live, self.config.group_sample)  # a group is judged by its median: a sample will do
-            d2s = [d2 for d2 in (self._cycle_d2(e, prov) for e in sample) if d2 is not None]
-            if d2s:
-                alone[group] = float(np.median(d2s))
+            d2 = self._group_d2(live, prov)
+            if d2 is not None:
+                alone[group] = d2
                 if len(self._groups) > 1:
-                    others = [d2 for d2 in (self._cycle_d2(e, own) for e in sample) if d2 is not None]
-                    with_others[group] = float(np.median(others)) if others else alone[group]
+                    others = self._group_d2(live, own)
+                    with_others[group] = d2 if others is None else others
         refuted = {g for g, d2 in alone.items() if d2 > self.gate}
         conflicted = [g for g in alone if g not in refuted and with_others.get(g, 0.0) > self.gate]
         if len(conflicted) >= 1:
@@ -556,15 +555,21 @@ class ConsistencyVerifier(Verifier):
             if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
         changes: list[Decision] = []
         for since, members, dependents in early.values():
-            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
-            d2s = [d2 for d2 in (self._cycle_d2(e, hidden) for e in _spread(live, self.config.group_sample))
-                   if d2 is not None]
-            if d2s and float(np.median(d2s)) > self.gate:
+            d2 = self._group_d2([self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED],
+                                hidden)
+            if d2 is not None and d2 > self.gate:
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
-                       f"median d²/σ0²={float(np.median(d2s)):.1f} > {self.gate:.1f} against the measurements "
-                       "without the groups confirmed before")
+                       f"median d²/σ0²={d2:.1f} > {self.gate:.1f} against the measurements without the groups "
+                       "confirmed before")
                 changes += self._refute(since, members, dependents, why)
         return changes
+
+    def _group_d2(self, live: list[_Entry], hidden: list[int]) -> float | None:
+        """Median d² of a group's closures against the measurements without ``hidden`` (None if no path): a group
+        is judged by its median, so an even sample of ``group_sample`` of them will do."""
+        d2s = [d2 for d2 in (self._cycle_d2(e, hidden) for e in _spread(live, self.config.group_sample))
+               if d2 is not None]
+        return float(np.median(d2s)) if d2s else None
 
     def _cycle_d2(self, entry: _Entry, without: list[int]) -> float | None:
         c = entry.candidate
