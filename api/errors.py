@@ -44,10 +44,6 @@ class Forbidden(errors.PosegraphError):
     code = "forbidden"
 
 
-class InvalidJson(errors.InputError):
-    code = "invalid_json"
-
-
 def error_body(code: str, message: str, field: str | None = None) -> bytes:
     return orjson.dumps({"error": {"code": code, "message": message, "field": field}})
 

@@ -31,6 +31,12 @@ class InputError(PosegraphError, ValueError):
     code = "invalid_input"
 
 
+class InvalidJsonError(InputError):
+    """A request body that is not JSON at all."""
+
+    code = "invalid_json"
+
+
 class FormatError(InputError):
     """A file that does not follow the format it claims to be in."""
 

@@ -68,49 +68,62 @@ def resample(samples: np.ndarray, t0: float, t1: float, p: ImuParams,
     to increase strictly (the spec checks it)."""
     if not t1 > t0:
         raise InputError(f"to.stamp ({t1!r}) must be later than from.stamp ({t0!r})", field="to_stamp")
-    if not np.all(np.isfinite(samples)):
+    if not np.isfinite(samples).all():
         bad = int(np.argwhere(~np.isfinite(samples))[0, 0])
         raise InputError(f"samples[{bad}] is not finite", field=f"{field}[{bad}]")
     t = samples[:, 0]
-    acc = samples[:, 1:4]
-    gyro = samples[:, 4:7]
-    for name, values, limit, unit in (("accelerometer", acc, p.max_accel, "m/s²"),
-                                      ("gyroscope", gyro, p.max_gyro, "rad/s")):
-        norms = np.sqrt(np.einsum("ij,ij->i", values, values))
-        if np.any(norms > limit):
-            bad = int(np.argmax(norms > limit))
-            raise InputError(f"samples[{bad}] has a {name} magnitude of {norms[bad]:.6g} {unit}, above the "
-                             f"limit {limit:g} (params.max_{'accel' if name[0] == 'a' else 'gyro'})",
-                             field=f"{field}[{bad}]")
-    gap = p.max_sample_gap_s
-    outside = (t < t0 - gap - STAMP_TOLERANCE) | (t > t1 + gap + STAMP_TOLERANCE)
-    if np.any(outside):
-        bad = int(np.argmax(outside))
+    _check_magnitudes(samples, p, field)
+    gap, tol = p.max_sample_gap_s, STAMP_TOLERANCE
+    if t[0] < t0 - gap - tol or t[-1] > t1 + gap + tol:  # t increases, so the ends tell
+        bad = 0 if t[0] < t0 - gap - tol else int(np.searchsorted(t, t1 + gap + tol, side="right"))
         raise InputError(f"samples[{bad}] at t={float(t[bad])!r} lies outside the interval [{t0!r}, {t1!r}] "
                          f"by more than max_sample_gap_s={gap:g}", field=f"{field}[{bad}]")
-    if t[0] > t0 + gap + STAMP_TOLERANCE or t[-1] < t1 - gap - STAMP_TOLERANCE:
+    if t[0] > t0 + gap + tol or t[-1] < t1 - gap - tol:
         raise InputError(f"samples cover [{float(t[0])!r}, {float(t[-1])!r}], which leaves more than "
                          f"max_sample_gap_s={gap:g} of the interval [{t0!r}, {t1!r}] without data", field=field)
-    if len(t) > 1:
-        gaps = np.diff(t)
-        if np.any(gaps > gap + STAMP_TOLERANCE):
-            bad = int(np.argmax(gaps > gap + STAMP_TOLERANCE)) + 1
-            raise InputError(f"samples[{bad - 1}] and samples[{bad}] are {gaps[bad - 1]:.6g} s apart, more than "
-                             f"max_sample_gap_s={gap:g}", field=f"{field}[{bad}]")
-    inside = t[(t > t0 + STAMP_TOLERANCE) & (t < t1 - STAMP_TOLERANCE)]
-    knots = np.concatenate(([t0], inside, [t1]))
-    mid = 0.5 * (knots[:-1] + knots[1:])
-    values = _interpolate(mid, t, samples[:, 1:7])
-    return values[:, :3], values[:, 3:], np.diff(knots)
+    gaps = np.diff(t)
+    if len(gaps) and gaps.max() > gap + tol:
+        bad = int(np.argmax(gaps > gap + tol)) + 1
+        raise InputError(f"samples[{bad - 1}] and samples[{bad}] are {gaps[bad - 1]:.6g} s apart, more than "
+                         f"max_sample_gap_s={gap:g}", field=f"{field}[{bad}]")
+    # Knots: t0, every sample strictly inside, t1. The signal is linear between consecutive knots, so its value
+    # at a sub-interval's midpoint is the mean of its values at the two knots.
+    first = int(np.searchsorted(t, t0 + tol, side="right"))
+    last = max(first, int(np.searchsorted(t, t1 - tol, side="left")))
+    knots = np.empty(last - first + 2)
+    knots[0], knots[-1], knots[1:-1] = t0, t1, t[first:last]
+    at_knots = np.empty((len(knots), 6))
+    at_knots[1:-1] = samples[first:last, 1:7]
+    at_knots[0], at_knots[-1] = _value_at(t0, t, samples[:, 1:7]), _value_at(t1, t, samples[:, 1:7])
+    values = 0.5 * (at_knots[:-1] + at_knots[1:])
+    # Contiguous rows reach integrateMeasurement without a copy each (measured: 1.9 against 2.2 µs a sample).
+    return np.ascontiguousarray(values[:, :3]), np.ascontiguousarray(values[:, 3:]), np.diff(knots)
 
 
-def _interpolate(x: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Rows of ``values`` (sampled at increasing ``t``) linearly interpolated at ``x``, held constant outside
-    ``[t[0], t[-1]]`` (the documented extrapolation): ``np.interp`` on all columns at once, one search."""
-    if len(t) == 1:
-        return np.repeat(values, len(x), axis=0)
-    j = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
-    w = np.clip((x - t[j]) / (t[j + 1] - t[j]), 0.0, 1.0)[:, None]
+def _check_magnitudes(samples: np.ndarray, p: ImuParams, field: str) -> None:
+    """Accelerometer and gyroscope norms against ``max_accel`` and ``max_gyro``, both in one pass."""
+    sensors = samples[:, 1:7].reshape(-1, 2, 3)
+    squared = np.einsum("ijk,ijk->ij", sensors, sensors)
+    over = squared > (p.max_accel**2, p.max_gyro**2)
+    if not over.any():
+        return
+    bad, column = (int(x) for x in np.argwhere(over)[0])
+    norm = math.sqrt(squared[bad, column])
+    name, limit, unit, which = (("accelerometer", p.max_accel, "m/s²", "accel") if column == 0 else
+                                ("gyroscope", p.max_gyro, "rad/s", "gyro"))
+    raise InputError(f"samples[{bad}] has a {name} magnitude of {norm:.6g} {unit}, above the "
+                     f"limit {limit:g} (params.max_{which})", field=f"{field}[{bad}]")
+
+
+def _value_at(x: float, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The row of ``values`` (sampled at increasing ``t``) linearly interpolated at ``x``, held constant outside
+    ``[t[0], t[-1]]`` (the documented extrapolation). Scalar code: numpy's vector calls cost more at two points."""
+    j = int(np.searchsorted(t, x, side="right")) - 1
+    if j < 0:
+        return values[0]
+    if j >= len(t) - 1:
+        return values[-1]
+    w = (x - t[j]) / (t[j + 1] - t[j])
     return values[j] * (1.0 - w) + values[j + 1] * w
 
 

@@ -1,16 +1,19 @@
 """Pydantic's validation errors as the project's own, with a field path a client can act on.
 
 Both edges that validate input use this: the API for query, path and small bodies, and the session host for
-factor batches (validated once, where they are applied, instead of once per process).
+factor batches (parsed and validated once, where they are applied: the service forwards a batch's body as
+bytes, see :func:`batch_from_json`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
+import orjson
 from pydantic import TypeAdapter, ValidationError
 
-from backend.errors import InputError, PosegraphError
+from backend.errors import InputError, InvalidJsonError, PosegraphError
 from backend.factors.specs import FactorSpec
 
 FACTOR_TAGS = frozenset({"prior", "between", "loop_closure", "position", "imu"})
@@ -68,3 +71,24 @@ def parse_factors(batch: list) -> list:
         return _FACTORS.validate_python(batch)
     except ValidationError as exc:
         raise as_posegraph_error(exc.errors(), ("factors",)) from None
+
+
+def batch_from_json(body: bytes, max_factors: int) -> list[Any]:
+    """The ``factors`` of a ``{"factors": [...]}`` body with the envelope checked (a non-empty list of at most
+    ``max_factors``); the factors themselves are checked by :func:`parse_factors`."""
+    try:
+        document = orjson.loads(body)
+    except orjson.JSONDecodeError as exc:
+        raise InvalidJsonError(f"the body is not valid JSON ({exc})") from None
+    if not isinstance(document, dict):
+        raise InputError('the body must be a JSON object {"factors": [...]}', field=None)
+    extra = sorted(set(document) - {"factors"})
+    if extra:
+        raise InputError(f"{extra[0]}: extra inputs are not permitted (a batch has only 'factors')", field=extra[0])
+    factors = document.get("factors")
+    if not isinstance(factors, list) or not factors:
+        raise InputError("factors: expected a non-empty list of factors", field="factors")
+    if len(factors) > max_factors:
+        raise InputError(f"a batch holds at most {max_factors} factors (max_batch_factors), "
+                         f"this one has {len(factors)}; split it", field="factors")
+    return factors

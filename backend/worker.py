@@ -23,7 +23,7 @@ from backend.conventions import PoseKey, pose_to_t_q
 from backend.errors import InputError, PosegraphError, StorageError
 from backend.session import BatchResult, Session, SessionConfig
 from backend.storage import FactorLog, session_log_path
-from backend.validation import as_posegraph_error, parse_factors
+from backend.validation import as_posegraph_error, batch_from_json, parse_factors
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,11 @@ class SessionHost:
             if self.batches_since_checkpoint >= self.host.checkpoint_every:
                 self._checkpoint()
         return self._batch_payload(result)
+
+    def apply_json(self, body: bytes, max_factors: int) -> dict:
+        """:meth:`apply` to a POST body as it came (the service does not parse it: one JSON parse in all, and
+        bytes cross the pipe instead of a pickled tree of Python objects)."""
+        return self.apply(batch_from_json(body, max_factors))
 
     def _drop(self, pending) -> None:
         """Take back a committed batch the session refused (or that only repeated logged factors)."""
@@ -231,7 +236,7 @@ class SessionHost:
             self.log.close()
 
 
-HANDLERS = ("apply", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
+HANDLERS = ("apply", "apply_json", "retract", "trajectory", "pose", "decisions", "info", "refine", "export_graph")
 #: Seconds without a request after which the host prepares the trajectory arrays (10k poses: ~60 ms of work that
 #: a write arriving meanwhile would wait behind): longer than the gap between posts of a robot streaming at 10 Hz.
 PREPARE_AFTER_S = 0.15

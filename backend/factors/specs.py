@@ -14,7 +14,8 @@ from typing import Annotated, Any, Literal
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PrivateAttr, ValidatorFunctionWrapHandler,
+                      WrapValidator, field_validator, model_validator)
 
 from backend import conventions as conv
 from backend.errors import InputError
@@ -371,6 +372,32 @@ class ImuSummary(_Strict):
         return full
 
 
+def _sample_rows(value: Any, handler: ValidatorFunctionWrapHandler) -> np.ndarray:
+    """Raw IMU samples as an (N, 7) float array: rows ``[t, ax, ay, az, gx, gy, gz]``, finite, ``t`` strictly
+    increasing. A regular batch is checked in numpy; pydantic's per-number validation (about 3 µs a sample,
+    a tenth of an IMU stream's time through the API) runs only to name what is wrong with an irregular one."""
+    try:
+        rows = np.array(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):  # ragged, or holding something that is not a number
+        rows = None
+    if rows is None or rows.ndim != 2 or rows.shape[1] != 7 or not len(rows) or not np.isfinite(rows).all():
+        checked = handler(value)  # raises for an empty list, a non-number, a non-finite number
+        for i, row in enumerate(checked):
+            if len(row) != 7:
+                raise InputError(f"samples[{i}] must be [t, ax, ay, az, gx, gy, gz], got {len(row)} numbers")
+        rows = np.array(checked, dtype=float)
+    steps = np.diff(rows[:, 0])
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0)) + 1
+        raise InputError(f"sample timestamps must increase strictly, samples[{i}] has t={float(rows[i, 0])}")
+    return rows
+
+
+#: The wire's list of rows (the JSON schema says so), held as an (N, 7) array once validated.
+SampleRows = Annotated[list[list[FiniteFloat]], Field(min_length=1), WrapValidator(_sample_rows),
+                       PlainSerializer(lambda rows: rows.tolist(), return_type=list[list[float]])]
+
+
 class ImuFactor(_FactorBase):
     """IMU between two keyframes: raw ``samples`` ``[t, ax, ay, az, gx, gy, gz]`` (s, m/s², rad/s, in the IMU
     frame), preintegrated on the server, or an on-board ``preintegrated`` summary. Exactly one of them."""
@@ -378,7 +405,7 @@ class ImuFactor(_FactorBase):
     type: Literal["imu"] = "imu"
     from_: KeyStr = Field(alias="from")
     to: KeyStr
-    samples: list[list[FiniteFloat]] | None = Field(default=None, min_length=1)
+    samples: SampleRows | None = None
     preintegrated: ImuSummary | None = None
     params: ImuParams | None = None
     from_stamp: Stamp | None = None
@@ -388,20 +415,6 @@ class ImuFactor(_FactorBase):
         description="m/s in the map frame: prior mean of from's velocity when this factor creates that state")
     from_velocity_sigma: float | None = Field(default=None, gt=0, allow_inf_nan=False,
                                               description="m/s, the sigma of that prior")
-
-    @field_validator("samples")
-    @classmethod
-    def _samples_well_formed(cls, samples: list[list[float]] | None) -> list[list[float]] | None:
-        if samples is None:
-            return samples
-        previous = -math.inf
-        for i, s in enumerate(samples):
-            if len(s) != 7:
-                raise InputError(f"samples[{i}] must be [t, ax, ay, az, gx, gy, gz], got {len(s)} numbers")
-            if s[0] <= previous:
-                raise InputError(f"sample timestamps must increase strictly, samples[{i}] has t={s[0]}")
-            previous = s[0]
-        return samples
 
     @model_validator(mode="after")
     def _one_kind(self) -> ImuFactor:

@@ -113,6 +113,22 @@ def test_end_interpolation_is_exact_for_a_linear_signal():
     assert d1.sum() + d2.sum() == pytest.approx(t1 - t0, abs=1e-15)
 
 
+def test_sub_intervals_take_the_interpolated_signal_at_their_midpoints():
+    """The definition, on random signals and intervals (ends between samples, on them, or beyond them)."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        t = np.cumsum(rng.uniform(0.002, 0.01, size=int(rng.integers(1, 40))))
+        signal = np.column_stack([t, rng.normal(size=(len(t), 6))])
+        t0 = t[0] + rng.choice([0.0, rng.uniform(-0.01, 0.01)])
+        t1 = max(t[-1] + rng.choice([0.0, rng.uniform(-0.01, 0.01)]), t0 + 1e-3)
+        acc, gyro, dt = imu.resample(signal, t0, t1, ImuParams(max_sample_gap_s=0.02))
+        knots = np.concatenate(([t0], t[(t > t0 + imu.STAMP_TOLERANCE) & (t < t1 - imu.STAMP_TOLERANCE)], [t1]))
+        np.testing.assert_allclose(dt, np.diff(knots), rtol=0, atol=1e-15)
+        mid = 0.5 * (knots[:-1] + knots[1:])
+        expected = np.column_stack([np.interp(mid, t, signal[:, 1 + i]) for i in range(6)])
+        np.testing.assert_allclose(np.hstack((acc, gyro)), expected, rtol=0, atol=1e-12)
+
+
 def test_preintegrated_summary_reproduces_the_raw_factor():
     s = imu_session(1)
     raw = next(r for r in s.records if r.spec.type == "imu" and r.role is None).gtsam_factor
@@ -235,7 +251,7 @@ def test_checkpoint_restore_is_bit_identical_and_continues_identically():
 
 
 def test_interpolation_matches_numpy_interp_with_constant_ends() -> None:
-    from backend.imu import _interpolate
+    from backend.imu import _value_at
 
     rng = np.random.default_rng(11)
     for n in (1, 2, 7, 40):
@@ -243,4 +259,5 @@ def test_interpolation_matches_numpy_interp_with_constant_ends() -> None:
         values = rng.normal(size=(n, 6))
         x = np.sort(rng.uniform(t[0] - 0.02, t[-1] + 0.02, size=25))
         expected = np.column_stack([np.interp(x, t, values[:, i]) for i in range(6)])
-        np.testing.assert_allclose(_interpolate(x, t, values), expected, rtol=0, atol=1e-12)
+        got = np.array([_value_at(float(xi), t, values) for xi in x])
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
