@@ -9,13 +9,20 @@ a ``ValueError``, which pydantic reports as a 422 on the offending field.
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any, Literal
 
 import gtsam
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, PlainSerializer, PrivateAttr, ValidatorFunctionWrapHandler,
-                      WrapValidator, field_validator, model_validator)
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PrivateAttr,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
+    model_validator,
+)
 
 from backend import conventions as conv
 from backend.errors import InputError
