@@ -37,6 +37,12 @@ def relative_covariance(W: np.ndarray, T_b: gtsam.Pose3) -> np.ndarray:
     return Ad @ W @ Ad.T
 
 
+def _symmetric(w: np.ndarray, u: np.ndarray, v: np.ndarray, n: int) -> csr_matrix:
+    """The undirected graph as a directed one holding both directions: searched with ``directed=True``, scipy
+    does not transpose it at every search (185 against 112 µs a search on 1,200 poses)."""
+    return csr_matrix((np.concatenate((w, w)), (np.concatenate((u, v)), np.concatenate((v, u)))), shape=(n, n))
+
+
 class PathCovariance:
     """Relative factors (odometry, accepted closures) as an undirected graph with world-frame covariances."""
 
@@ -164,9 +170,14 @@ class PathCovariance:
         self.version += 1
 
     def refresh(self, estimate: Callable[[int], gtsam.Pose3]) -> None:
-        """Re-express every factor's world covariance at the current estimate."""
-        for edge in range(self._n_edges):
-            self._C[edge] = world_covariance(estimate(self._keys[int(self._v[edge])]), self._cov[edge])
+        """Re-express every factor's world covariance at the current estimate (one adjoint per pose, one
+        stacked product for all factors: the same numbers as :func:`world_covariance` factor by factor)."""
+        m = self._n_edges
+        if not m:
+            return
+        nodes, at = np.unique(self._v[:m], return_inverse=True)
+        Ad = np.array([estimate(self._keys[int(n)]).AdjointMap() for n in nodes])[at]
+        self._C[:m] = Ad @ np.asarray(self._cov) @ np.swapaxes(Ad, 1, 2)
         for node, edge in enumerate(self._parent_edge):  # parents precede their children
             if edge >= 0:
                 self._P[node] = self._P[int(self._u[edge])] + self._C[edge]
@@ -179,8 +190,7 @@ class PathCovariance:
         if self._csr is None or self._csr[0] != self.version or (nodes is not None and nodes > self._csr[1]):
             n = len(self._keys)
             on = self._on[:m]
-            self._csr = (self.version, n, csr_matrix((self._w[:m][on], (self._u[:m][on], self._v[:m][on])),
-                                                     shape=(n, n)))
+            self._csr = (self.version, n, _symmetric(self._w[:m][on], self._u[:m][on], self._v[:m][on], n))
         return self._csr[2]
 
     def _built(self) -> int:
@@ -195,7 +205,7 @@ class PathCovariance:
             self._trees_key = key
         tree = self._trees.get(source)
         if tree is None:
-            dist, pred = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+            dist, pred = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
             tree = self._trees[source] = (dist, pred.tolist())
         return tree
 
@@ -268,12 +278,12 @@ class PathCovariance:
                 if other is not None:
                     on[other] = True
                     pair[(u, v)] = pair[(v, u)] = other
-            graph = csr_matrix((self._w[:m][on], (self._u[:m][on], self._v[:m][on])), shape=(len(self._keys),) * 2)
+            graph = _symmetric(self._w[:m][on], self._u[:m][on], self._v[:m][on], len(self._keys))
             self._masked[hidden] = (graph, {**self._pair, **pair} if pair else self._pair, {})
         graph, pair, trees = self._masked[hidden]
         tree = trees.get(b)
         if tree is None:
-            dist, pred = dijkstra(graph, directed=False, indices=b, return_predecessors=True)
+            dist, pred = dijkstra(graph, directed=True, indices=b, return_predecessors=True)
             tree = trees[b] = (dist, pred.tolist())
         return tree, pair
 

@@ -203,6 +203,40 @@ def test_path_bound_is_conservative_against_the_joint_marginal():
         assert np.linalg.eigvals(np.linalg.solve(exact, bound)).real.min() >= 0.99
 
 
+def test_lightest_paths_and_refresh_on_a_random_graph():
+    """Paths weigh what an undirected Dijkstra says they weigh; a refresh re-expresses each factor exactly as
+    ``world_covariance`` does on its own."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    from backend.verification.geometry import world_covariance
+
+    rng = np.random.default_rng(3)
+    n = 60
+    poses = {k: _random_pose(rng) for k in range(n)}
+    paths = PathCovariance()
+    edges = [(k, k + 1) for k in range(n - 1)] + [tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(40)]
+    covs = []
+    for u, v in edges:
+        A = rng.normal(size=(6, 6))
+        covs.append(A @ A.T + 0.1 * np.eye(6))
+        paths.add(u, v, covs[-1], poses[v], poses[u].between(poses[v]))
+    weight = {}  # a pair of poses is searched along its first factor
+    for (u, v), cov in zip(edges, covs, strict=True):
+        weight.setdefault((min(u, v), max(u, v)), np.trace(cov) + 1e-12)
+    us, vs = zip(*weight, strict=True)
+    dist = dijkstra(csr_matrix((list(weight.values()), (us, vs)), shape=(n, n)), directed=False)
+    for a, b in rng.choice(n, size=(30, 2)):
+        path = paths.path_edges(int(a), int(b))
+        assert sum(np.trace(covs[e]) + 1e-12 for e in path) == pytest.approx(dist[a, b], rel=1e-12)
+        W = paths.world(int(a), int(b))
+        np.testing.assert_allclose(W, sum((paths._C[e] for e in path), np.zeros((6, 6))), rtol=1e-12, atol=1e-12)
+    moved = {k: p.compose(_random_pose(rng)) for k, p in poses.items()}
+    paths.refresh(moved.__getitem__)
+    for e, (_, v) in enumerate(edges):
+        assert np.array_equal(paths._C[e], world_covariance(moved[v], covs[e]))
+
+
 def test_same_stream_same_decisions():
     g = _graph()
     batches, _ = outliers.labelled_stream(g, "random", 0.5, 3)
