@@ -203,14 +203,17 @@ def test_path_bound_is_conservative_against_the_joint_marginal():
         assert np.linalg.eigvals(np.linalg.solve(exact, bound)).real.min() >= 0.99
 
 
-def test_lightest_paths_and_refresh_on_a_random_graph():
+@pytest.mark.parametrize("radius", [32.0, 0.05])  # bounded searches grown from a radius that reaches all or little
+def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
     """Paths weigh what an undirected Dijkstra says they weigh; a refresh re-expresses each factor exactly as
     ``world_covariance`` does on its own."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import dijkstra
 
+    from backend.verification import geometry
     from backend.verification.geometry import world_covariance
 
+    monkeypatch.setattr(geometry, "FIRST_RADIUS", radius)
     rng = np.random.default_rng(3)
     n = 60
     poses = {k: _random_pose(rng) for k in range(n)}
