@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 DEFAULT_SESSION = "default"
 #: Operations whose replies are a few kB at most (a batch's results, one pose, counts), and the largest
 #: request sent without a thread: well under Linux's 64 KiB pipe buffer, so writing it never blocks the loop.
-_SMALL_REPLIES = frozenset({"apply", "apply_json", "retract", "pose", "info"})
+_SMALL_REPLIES = frozenset({"apply_json", "retract", "pose", "info"})
 _INLINE_BYTES = 32 * 1024
 _CONTEXT = None
 
@@ -255,13 +255,8 @@ class SessionManager:
         handle.process, handle.conn, handle.info, handle.status = fresh.process, fresh.conn, fresh.info, fresh.status
         handle.watcher = fresh.watcher
 
-    async def apply(self, name: str, factors: list[dict]) -> dict:
-        result = await self.call(name, "apply", factors=factors)
-        self._publish(self.handle(name), result)
-        return result
-
     async def apply_json(self, name: str, body: bytes, max_factors: int) -> dict:
-        """:meth:`apply` to a ``{"factors": [...]}`` body, parsed and checked by the session host."""
+        """Apply a ``{"factors": [...]}`` body as one batch; the session host parses and checks it."""
         result = await self.call(name, "apply_json", body=body, max_factors=max_factors)
         self._publish(self.handle(name), result)
         return result
