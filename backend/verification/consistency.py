@@ -37,6 +37,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    and what leaned on it or was rejected while it stood is judged again. A candidate the estimate refuses only
    because of a group waits to compete with it. Groups that stand ``confirm_after`` reviews once σ0² is known
    are confirmed; those confirmed before σ0² settled (``settled_min_samples``) are judged once more when it has.
+   A group is judged by its median, but at either judgement each member must also fit on its own (d² within the
+   retraction quantile): a group grows by cliques that share a member, and the uncalibrated pairwise test can
+   let true closures into a false group (or false ones into a true group), whose median they then carry.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -511,28 +514,61 @@ class ConsistencyVerifier(Verifier):
             why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
                    f"competing {min(alone.values()):.1f}, gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})")
             changes += self._refute(since, members, self._dependents.pop(group, []), why)
-        if self.calibrated:  # old enough to have met its competitors: confirmed
+        if self.calibrated:  # old enough to have met its competitors: confirmed, without its strays
             for group in [g for g in alone if g not in refuted and g not in conflicted and
                           self._groups[g][0] <= self._reviews - self.config.confirm_after]:
                 since, members = self._groups.pop(group)
+                dependents = self._dependents.pop(group, [])
+                strays = self._strays(members, prov)
+                if strays:
+                    changes += self._refute_strays(since, members, strays, dependents, "at its confirmation",
+                                                   "provisional groups")
+                    dependents = []  # judged again
                 for i in members:
                     self._entries[i].group = None
-                dependents = self._dependents.pop(group, [])
                 for i in dependents:
                     self._entries[i].leans = None
                 if not self.settled:
                     self._early[group] = (since, members, dependents)
         return changes
 
-    def _refute(self, since: int, members: list[int], dependents: list[int], why: str) -> list[Decision]:
-        """Retract a group for good; what leaned on it, or was rejected while it stood, is judged again."""
+    def _strays(self, members: list[int], hidden: list[int]) -> dict[int, float]:
+        """Members of a group that passes by its median but fail, each on its own, against the measurements
+        without ``hidden`` (d² over the retraction quantile): index -> d². A group grows by cliques that share a
+        member, and the pairwise test is uncalibrated, so true closures can join a false group (measured on
+        garage local-group 10 %: a group of 24 true closures, d² ≤ 0.01, and 20 false ones, d² 620-820, with
+        median 0.004) and carry it: the median judges the group, every member must fit on its own."""
+        out = {}
+        for i in members:
+            e = self._entries[i]
+            if e.status is Status.ACCEPTED:
+                d2 = self._cycle_d2(e, hidden)
+                if d2 is not None and d2 > self.retract_gate:
+                    out[i] = d2
+        return out
+
+    def _refute_strays(self, since: int, members: list[int], strays: dict[int, float], dependents: list[int],
+                       when: str, without: str) -> list[Decision]:
+        """Retract a group's strays for good; the group's dependents (their paths may run through a stray) and
+        the candidates rejected while the strays stood are judged again."""
+        live = sum(1 for i in members if self._entries[i].status is Status.ACCEPTED)
+        reasons = {i: (f"refuted {when}: d²/σ0²={d2:.1f} > χ²(6, {self.config.retract_probability})="
+                       f"{self.retract_gate:.1f} against the measurements without {without}, while its "
+                       f"group of {live} fits them (σ0²={self.variance_factor:.3g})") for i, d2 in strays.items()}
+        return self._refute(since, sorted(strays), dependents, reasons)
+
+    def _refute(self, since: int, members: list[int], dependents: list[int], why: str | dict[int, str]
+                ) -> list[Decision]:
+        """Retract a group (or, with a reason per member, those members) for good; what leaned on it, or was
+        rejected while it stood, is judged again."""
         changes: list[Decision] = []
         live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
         for e in live:
             e.refuted = True
             # accepted in this very review: it never reached the graph, so it is simply rejected
             status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
-            changes.append(self._set(e, status, f"{_who(e.candidate)}: its group of {len(live)} is {why}"))
+            text = why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
+            changes.append(self._set(e, status, f"{_who(e.candidate)}: {text}"))
             self._link(e, False)
         for i in dependents:  # they leaned on it: judged again, from the next review
             e = self._entries[i]
@@ -562,6 +598,11 @@ class ConsistencyVerifier(Verifier):
                        f"median d²/σ0²={d2:.1f} > {self.gate:.1f} against the measurements without the groups "
                        "confirmed before")
                 changes += self._refute(since, members, dependents, why)
+            elif d2 is not None:
+                strays = self._strays(members, hidden)
+                if strays:
+                    changes += self._refute_strays(since, members, strays, dependents, "once σ0² settled",
+                                                   "the groups confirmed before")
         return changes
 
     def _group_d2(self, live: list[_Entry], hidden: list[int]) -> float | None:

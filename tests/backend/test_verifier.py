@@ -323,3 +323,22 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
     assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
     trues = [v for k, v in status.items() if outliers.is_true(k)]
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
+
+
+def test_false_closures_carried_by_a_true_group_are_refuted_on_their_own():
+    """garage (GTSAM's parking-garage.g2o), local-group 10 %, its first 760 poses: before σ0² is known (it settles
+    at 1e-3) the uncalibrated pairwise test lets true closures join false groups (24 true and 20 false in one);
+    the group's median d² is a true one's and fits, while each false one, on its own, fails against the
+    measurements without the groups (620-820 once σ0² settles). Judged only by the median, 25 false closures of
+    two groups stay (measured)."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("garage")
+    batches, _ = outliers.labelled_stream(graph, "local-group", 0.1, 1)
+    session = _run(batches[:760])
+    status = _status(session)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    strays = [d for d in session.decisions if "while its group of" in d.reason]
+    assert strays and all(outliers.is_false(d.id) and d.status == "retracted" for d in strays)
+    trues = [v for k, v in status.items() if outliers.is_true(k)]
+    assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
