@@ -25,11 +25,10 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
    χ²(6) quantile ``retract_probability`` no longer fits and is ``retracted``. A retracted closure is
    re-gated at each full check and re-admitted (``accepted``) if it fits again.
-6. Calibration: every χ² test (the pairwise one in its second form, with the cycle's legs) is taken over σ0²,
-   the variance factor of the stated covariances, estimated from the innovations of accepted closures
-   (``calibration_quantile``; clipped to ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too
-   large, so uncalibrated gates pass false closures its data rules out. Before the first loop closes there is
-   nothing to calibrate with.
+6. Calibration: every χ² test but the pairwise one is taken over σ0², the variance factor of the stated
+   covariances, estimated from the innovations of accepted closures (``calibration_quantile``; clipped to
+   ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
+   false closures its data rules out. Before the first loop closes there is nothing to calibrate with.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
@@ -164,12 +163,12 @@ class ConsistencyVerifier(Verifier):
         self._reviews = 0
         self._marginals: dict[int, np.ndarray] = {}
         self._poses: dict[int, gtsam.Pose3] = {}
-        self._pairs: dict[tuple[int, int], tuple[float, float | None]] = {}  # uncalibrated cycle d² (_pair_d2)
+        self._pairs: dict[tuple[int, int], bool] = {}
         self._paths = PathCovariance()
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
-        self._clique_memo: tuple[tuple[float, ...], set[int]] = ((), set())
+        self._clique_memo: tuple[tuple[int, ...], set[int]] = ((), set())
         self._view: MarginalView | None = None
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
         self._groups: dict[int, tuple[int, list[int]]] = {}  # provisional: id -> (review accepted, members)
@@ -379,8 +378,8 @@ class ConsistencyVerifier(Verifier):
                 if e.status is Status.ACCEPTED and e.batch >= self._reviews - self.config.max_pending_reviews:
                     support.append(i)
             pool = [i for i, _, _ in weak] + support[::-1]
-            key = (*pool, self.variance_factor)
-            if self._clique_memo[0] != key:  # pair d² are cached, so the same pool and σ0² have the same clique
+            key = tuple(pool)
+            if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
                 self._clique_memo = (key, set(self._max_clique(pool)))
             clique = self._clique_memo[1]
             for index, d2, ratio in weak:
@@ -648,49 +647,28 @@ class ConsistencyVerifier(Verifier):
         key = (i.index, j.index)
         found = self._pairs.get(key)
         if found is None:
-            found = self._pairs[key] = self._pair_d2(i, j)
-        return self._pair_passes(*found)
-
-    def _pair_passes(self, stated: float, full: float | None) -> bool:
-        return stated <= self.gate and (full is None or full / self.variance_factor <= self.gate)
+            found = self._pairs[key] = self.pair_consistent(i, j)[0]
+        return found
 
     def pair_consistent(self, i: Candidate, j: Candidate, view: SessionView | None = None) -> tuple[bool, float]:
-        """PCM's test: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within the χ² gate. Two forms must
-        both pass (``d²`` returned is the larger): with the covariance of both measurements alone, uncalibrated
-        (the estimate's uncertainty along the cycle neglected: for competing hypotheses of one edge it is zero),
-        and with the cycle's two legs too (their odometry chains' bounds), over σ0². Stated covariances can be
-        so pessimistic that the first is vacuous: garage states 0.5 rad and 1 m (σ0² = 1e-3), so any two of its
-        "same place" claims passed it, and true closures joined false groups through it."""
+        """PCM's test: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within the χ² gate, with the
+        covariance of both measurements (the estimate's own uncertainty along the cycle is neglected: for
+        competing hypotheses of one edge it is zero)."""
         if view is not None and view is not self._view:
             self._begin(view)
-        stated, full = self._pair_d2(i, j)
-        return self._pair_passes(stated, full), max(stated, stated if full is None else full / self.variance_factor)
-
-    def _pair_d2(self, i: Candidate, j: Candidate) -> tuple[float, float | None]:
-        """Uncalibrated d² of the cycle without and with its legs (None if a leg has no path)."""
         est = self._pose
         B = est(i.key_to).between(est(j.key_to))
         A = est(j.key_from).between(est(i.key_from))
         zj_inv = j.T_from_to.inverse()
         cycle = i.T_from_to.compose(B).compose(zj_inv).compose(A)
         e = gtsam.Pose3.Logmap(cycle)
-        # Right-perturbations of z_i, z_j and the leg B moved to the cycle's right end (the leg A is there).
+        # Right-perturbation of z_i and z_j moved to the cycle's right end.
         Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
         Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
         S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
-        stated = _mahalanobis2(e, S)
-        W_B, W_A = self._leg(i.key_to, j.key_to), self._leg(j.key_from, i.key_from)
-        if W_B is None or W_A is None:
-            return stated, None
-        Ad_B = zj_inv.compose(A).inverse().AdjointMap()
-        legs = (Ad_B @ relative_covariance(W_B, est(j.key_to)) @ Ad_B.T
-                + relative_covariance(W_A, est(i.key_from)))
-        return stated, _mahalanobis2(e, S + legs)
-
-    def _leg(self, key_a: int, key_b: int) -> np.ndarray | None:
-        """``W`` of a cycle leg: its odometry chain's bound (O(1)), else the lightest path's."""
-        W = self._paths.chain_world(key_a, key_b)
-        return W if W is not None else self._paths.world(key_a, key_b)
+        # Not calibrated: the test neglects the estimate's own uncertainty along the cycle, so it is strict already.
+        d2 = _mahalanobis2(e, S)
+        return d2 <= self.gate, d2
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         cands = [self._entries[i].candidate for i in indices]
