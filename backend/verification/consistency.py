@@ -537,9 +537,7 @@ class ConsistencyVerifier(Verifier):
         without ``hidden`` (d² over the retraction quantile): index -> d². A group grows by cliques that share a
         member, and the pairwise test is uncalibrated, so true closures can join a false group (measured on
         garage local-group 10 %: a group of 24 true closures, d² ≤ 0.01, and 20 false ones, d² 620-820, with
-        median 0.004) and carry it: the median judges the group, every member must fit on its own. Only as many
-        as the clique rule admits on their own (``min_support``) count: a lone failing member is the tail of the
-        path bound's d² (manhattan random 100 %: one true closure at 47.7), left to the fit check."""
+        median 0.004) and carry it: the median judges the group, every member must fit on its own."""
         out = {}
         for i in members:
             e = self._entries[i]
@@ -547,7 +545,7 @@ class ConsistencyVerifier(Verifier):
                 d2 = self._cycle_d2(e, hidden)
                 if d2 is not None and d2 > self.retract_gate:
                     out[i] = d2
-        return out if len(out) >= self.config.min_support else {}
+        return out
 
     def _refute_strays(self, since: int, members: list[int], strays: dict[int, float], dependents: list[int],
                        when: str, without: str) -> list[Decision]:
