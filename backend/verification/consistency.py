@@ -46,6 +46,7 @@ A front-end's ``score`` and ``source`` are quoted in the reasons but never chang
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -106,6 +107,19 @@ class ConsistencyConfig(BaseModel):
                                     "recently accepted closures.")
     min_variance_factor: float = Field(default=1e-3, gt=0, le=1, description="Floor of σ0² (its ceiling is 1: "
                                        "the gate never becomes looser than the stated covariances).")
+
+
+def linear_quantile(ascending: Sequence[float], q: float) -> float:
+    """``np.quantile(values, q)`` (its default, linear method) of values sorted ascending, computed as numpy does
+    (same index, same two-sided interpolation), so the result is the same float."""
+    n = len(ascending)
+    virtual = (n - 1) * q
+    lo = int(np.floor(virtual))
+    if lo >= n - 1:
+        return float(ascending[-1])
+    gamma = virtual - lo
+    a, b = ascending[lo], ascending[lo + 1]
+    return float(b - (b - a) * (1 - gamma) if gamma >= 0.5 else a + (b - a) * gamma)
 
 
 def between_jacobians(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray,
@@ -171,6 +185,7 @@ class ConsistencyVerifier(Verifier):
         self._clique_memo: tuple[tuple[int, ...], set[int]] = ((), set())
         self._view: MarginalView | None = None
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
+        self._sorted_window: tuple[int, list[float]] | None = None  # (len(_units), its window sorted): a cache
         self._groups: dict[int, tuple[int, list[int]]] = {}  # provisional: id -> (review accepted, members)
         self._groups_changed = False
         self._next_group = 0
@@ -182,11 +197,11 @@ class ConsistencyVerifier(Verifier):
     # ------------------------------------------------------------------------------------- interface
     def export_state(self) -> dict:
         state = dict(self.__dict__)
-        state["_view"], state["_poses"], state["_marginals"] = None, {}, {}
+        state["_view"], state["_poses"], state["_marginals"], state["_sorted_window"] = None, {}, {}, None
         return state
 
     def restore_state(self, state: object) -> None:
-        self.__dict__.update(state)  # type: ignore[arg-type]
+        self.__dict__.update({"_sorted_window": None, **state})  # type: ignore[arg-type]
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -318,8 +333,22 @@ class ConsistencyVerifier(Verifier):
         q = self.config.calibration_quantile
         self._units.append(entry.raw_d2 / _chi2_quantile(q, entry.dof))
         if len(self._units) >= self.config.calibration_min_samples:
-            window = self._units[-self.config.calibration_window:]
-            self.variance_factor = float(np.clip(np.quantile(window, q), self.config.min_variance_factor, 1.0))
+            self.variance_factor = float(np.clip(self._window_quantile(q), self.config.min_variance_factor, 1.0))
+
+    def _window_quantile(self, q: float) -> float:
+        """``np.quantile`` (linear) of the last ``calibration_window`` units, on a copy of the window kept sorted as
+        units arrive (one insertion and one removal per closure instead of a selection over the window)."""
+        units, size = self._units, self.config.calibration_window
+        cached = self._sorted_window
+        if cached is None or cached[0] != len(units) - 1:
+            window = sorted(units[-size:])
+        else:
+            window = cached[1]
+            bisect.insort(window, units[-1])
+            if len(units) > size:
+                del window[bisect.bisect_left(window, units[-size - 1])]
+        self._sorted_window = (len(units), window)
+        return linear_quantile(window, q)
 
     def _marginal(self, key: int) -> np.ndarray:
         if key not in self._marginals:
@@ -699,7 +728,7 @@ class ConsistencyVerifier(Verifier):
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:
         """Whitened residual² of ``entry`` at the current estimate, over σ0² when ``calibrated``."""
         c = entry.candidate
-        e, _, _ = between_jacobians(self._pose(c.key_from), self._pose(c.key_to), c.T_from_to)
+        e = gtsam.Pose3.Logmap(c.T_from_to.between(self._pose(c.key_from).between(self._pose(c.key_to))))
         return float(e @ entry.info @ e) / (self.variance_factor if calibrated else 1.0)
 
     def _fit_check(self, full: bool) -> list[Decision]:

@@ -240,6 +240,21 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
         assert np.array_equal(paths._C[e], world_covariance(moved[v], covs[e]))
 
 
+def test_variance_factor_window_quantile_is_numpys():
+    """σ0²'s sliding-window quantile, kept sorted incrementally, is the very float ``np.quantile`` gives."""
+    from backend.verification.consistency import linear_quantile
+
+    rng = np.random.default_rng(4)
+    verifier = ConsistencyVerifier(ConsistencyConfig(calibration_window=7))
+    for n in range(1, 60):
+        values = rng.lognormal(size=n)
+        assert linear_quantile(sorted(values), 0.9) == np.quantile(values, 0.9)
+        verifier._units.append(float(values[0]))
+        for q in (0.9, 0.5):
+            verifier._sorted_window = None if q == 0.5 else verifier._sorted_window  # cold and warm caches
+            assert verifier._window_quantile(q) == np.quantile(verifier._units[-7:], q)
+
+
 def test_same_stream_same_decisions():
     g = _graph()
     batches, _ = outliers.labelled_stream(g, "random", 0.5, 3)
