@@ -92,9 +92,9 @@ def resample(samples: np.ndarray, t0: float, t1: float, p: ImuParams,
     last = max(first, int(np.searchsorted(t, t1 - tol, side="left")))
     knots = np.empty(last - first + 2)
     knots[0], knots[-1], knots[1:-1] = t0, t1, t[first:last]
+    signal = samples[:, 1:7]
     at_knots = np.empty((len(knots), 6))
-    at_knots[1:-1] = samples[first:last, 1:7]
-    at_knots[0], at_knots[-1] = _value_at(t0, t, samples[:, 1:7]), _value_at(t1, t, samples[:, 1:7])
+    at_knots[0], at_knots[1:-1], at_knots[-1] = _value_at(t0, t, signal), signal[first:last], _value_at(t1, t, signal)
     values = 0.5 * (at_knots[:-1] + at_knots[1:])
     # Contiguous rows reach integrateMeasurement without a copy each (measured: 1.9 against 2.2 µs a sample).
     return np.ascontiguousarray(values[:, :3]), np.ascontiguousarray(values[:, 3:]), np.diff(knots)
