@@ -55,15 +55,14 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
     cached = trees.get(source)
     if cached is not None and (np.isfinite(cached[0][target]) or cached[2] == np.inf):
         return cached[0], cached[1]
-    if cached is None:
-        radius = FIRST_RADIUS * float(graph.data.mean()) if graph.nnz else np.inf
-    else:
-        radius = cached[2] * 4.0 if cached[2] * 4.0 < graph.data.sum() else np.inf
+    total = float(graph.data.sum())  # no path is longer: a radius beyond it is no bound
+    radius = FIRST_RADIUS * total / max(graph.nnz, 1) if cached is None else cached[2] * 4.0
     while True:
+        radius = np.inf if radius >= total else radius
         dist, pred = dijkstra(graph, directed=True, indices=source, return_predecessors=True, limit=radius)
         if np.isfinite(dist[target]) or radius == np.inf:
             break
-        radius = radius * 4.0 if radius * 4.0 < graph.data.sum() else np.inf
+        radius *= 4.0
     trees[source] = (dist, pred.tolist(), radius)
     return dist, trees[source][1]
 
