@@ -59,7 +59,7 @@ from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
-from backend.verification.geometry import PathCovariance, relative_covariance
+from backend.verification.geometry import PathCovariance, mahalanobis2, mahalanobis2_one, relative_covariance
 from backend.verification.robust import KernelName, make_kernel
 
 
@@ -304,7 +304,7 @@ class ConsistencyVerifier(Verifier):
             W = self._paths.chain_world(c.key_from, c.key_to)
             if W is not None:  # the odometry chain's bound, O(1): enough to refuse most false candidates
                 S = Hb @ relative_covariance(W, T_b) @ Hb.T + entry.R
-                raw = _mahalanobis2(e, S)
+                raw = mahalanobis2_one(e, S)
                 if raw / self.variance_factor > self.gate:
                     entry.raw_d2, entry.dof = raw, _dof(e)
                     return e, S, raw / self.variance_factor
@@ -320,7 +320,7 @@ class ConsistencyVerifier(Verifier):
             later = max(c.key_from, c.key_to)
             H = Hb if later == c.key_to else Ha
             S = H @ self._marginal(later) @ H.T + entry.R
-        raw = _mahalanobis2(e, S)
+        raw = mahalanobis2_one(e, S)
         entry.raw_d2, entry.dof = raw, _dof(e)
         return e, S, raw / self.variance_factor
 
@@ -652,7 +652,7 @@ class ConsistencyVerifier(Verifier):
         e = gtsam.Pose3.Logmap(c.T_from_to.between(h))
         Jinv = gtsam.Pose3.LogmapDerivative(e)
         S = Jinv @ relative_covariance(W, self._pose(c.key_to)) @ Jinv.T + entry.R
-        return _mahalanobis2(e, S) / self.variance_factor
+        return mahalanobis2_one(e, S) / self.variance_factor
 
     def _requeue_rejected(self, since: int) -> None:
         """Candidates the gate rejected since review ``since`` (a refuted group may have bent the estimate they
@@ -672,40 +672,47 @@ class ConsistencyVerifier(Verifier):
         else:
             self._paths.set_active(entry.edge, active)
 
-    def _pair(self, i: Candidate, j: Candidate) -> bool:
-        key = (i.index, j.index)
-        found = self._pairs.get(key)
-        if found is None:
-            found = self._pairs[key] = self.pair_consistent(i, j)[0]
-        return found
-
     def pair_consistent(self, i: Candidate, j: Candidate, view: SessionView | None = None) -> tuple[bool, float]:
-        """PCM's test: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within the χ² gate, with the
-        covariance of both measurements (the estimate's own uncertainty along the cycle is neglected: for
-        competing hypotheses of one edge it is zero)."""
+        """PCM's test of one pair (see :meth:`_pairs_d2`): ``(consistent, d²)``."""
         if view is not None and view is not self._view:
             self._begin(view)
-        est = self._pose
-        B = est(i.key_to).between(est(j.key_to))
-        A = est(j.key_from).between(est(i.key_from))
-        zj_inv = j.T_from_to.inverse()
-        cycle = i.T_from_to.compose(B).compose(zj_inv).compose(A)
-        e = gtsam.Pose3.Logmap(cycle)
-        # Right-perturbation of z_i and z_j moved to the cycle's right end.
-        Ad_i = B.compose(zj_inv).compose(A).inverse().AdjointMap()
-        Ad_j = A.inverse().compose(j.T_from_to).AdjointMap()
-        S = Ad_i @ self._entries[i.index].R @ Ad_i.T + Ad_j @ self._entries[j.index].R @ Ad_j.T
-        # Not calibrated: the test neglects the estimate's own uncertainty along the cycle, so it is strict already.
-        d2 = _mahalanobis2(e, S)
+        d2 = float(self._pairs_d2([(i, j)])[0])
         return d2 <= self.gate, d2
+
+    def _pairs_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
+        """PCM's test, for many pairs at once: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within
+        the χ² gate, with the covariance of both measurements (the estimate's own uncertainty along the cycle is
+        neglected: for competing hypotheses of one edge it is zero). Not calibrated: neglecting that uncertainty
+        makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
+        The poses are composed one pair at a time (GTSAM's Logmap beats numpy's on any stack); the covariances
+        and the solves, most of the cost, are stacked."""
+        est = self._pose
+        e, Ad_i, Ad_j = [], [], []
+        for i, j in pairs:
+            B = est(i.key_to).between(est(j.key_to))
+            A = est(j.key_from).between(est(i.key_from))
+            tail = B.compose(j.T_from_to.inverse()).compose(A)
+            e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
+            Ad_i.append(tail.inverse().AdjointMap())
+            Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
+        Ad_i, Ad_j = np.array(Ad_i), np.array(Ad_j)
+        R_i = np.array([self._entries[i.index].R for i, _ in pairs])
+        R_j = np.array([self._entries[j.index].R for _, j in pairs])
+        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
+        return mahalanobis2(np.array(e), S)
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
+        missing = [(cands[p], cands[q]) for p in range(n) for q in range(p + 1, n)
+                   if (cands[p].index, cands[q].index) not in self._pairs]
+        if missing:  # pair results are cached: the estimate each was first tested on decides it
+            for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
+                self._pairs[(i.index, j.index)] = bool(d2 <= self.gate)
         adj: list[set[int]] = [set() for _ in range(n)]
         for p in range(n):
             for q in range(p + 1, n):
-                if self._pair(cands[p], cands[q]):
+                if self._pairs[(cands[p].index, cands[q].index)]:
                     adj[p].add(q)
                     adj[q].add(p)
         best: list[int] = []
@@ -813,23 +820,26 @@ def _dof(e: np.ndarray) -> int:
     return 3 if max(abs(e[0]), abs(e[1]), abs(e[5])) < 1e-9 else 6
 
 
-def _mahalanobis2(e: np.ndarray, S: np.ndarray) -> float:
-    """``eᵀS⁻¹e``; infinite when the estimate has degenerated (non-finite or singular), so the test fails."""
-    try:
-        d2 = float(e @ np.linalg.solve(S, e))
-    except np.linalg.LinAlgError:
-        return float("inf")
-    return d2 if np.isfinite(d2) else float("inf")
-
-
 def _who(c: Candidate) -> str:
     spec = c.spec
     score = "" if spec.score is None else f", score {spec.score:g}"
     return f"{spec.from_}->{spec.to} ({spec.source}{score})"
 
 
+#: Covariances by the bytes of their noise model's R: a stream's odometry shares a few noise models, and the
+#: inversion costs more than the lookup. Read-only arrays, shared by the factors that have them.
+_COVARIANCES: dict[bytes, np.ndarray] = {}
+
+
 def _covariance(noise: gtsam.noiseModel.Base) -> np.ndarray:
     if isinstance(noise, gtsam.noiseModel.Robust):
         noise = noise.noise()
     R = noise.R()
-    return np.linalg.inv(R.T @ R)
+    key = R.tobytes()
+    cov = _COVARIANCES.get(key)
+    if cov is None:
+        if len(_COVARIANCES) >= 4096:
+            _COVARIANCES.clear()
+        cov = _COVARIANCES[key] = np.linalg.inv(R.T @ R)
+        cov.flags.writeable = False
+    return cov

@@ -37,6 +37,25 @@ def relative_covariance(W: np.ndarray, T_b: gtsam.Pose3) -> np.ndarray:
     return Ad @ W @ Ad.T
 
 
+def mahalanobis2(e: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """``eᵢᵀSᵢ⁻¹eᵢ`` for stacks ``(N, 6)``, ``(N, 6, 6)``; infinite where ``Sᵢ`` is singular or the result is not
+    finite (a degenerate estimate fails every test)."""
+    try:
+        d2 = np.einsum("ni,ni->n", e, np.linalg.solve(S, e[..., None])[..., 0])
+    except np.linalg.LinAlgError:  # a singular system among them: one by one
+        d2 = np.array([mahalanobis2_one(e[k], S[k]) for k in range(len(e))])
+    return np.where(np.isfinite(d2), d2, np.inf)
+
+
+def mahalanobis2_one(e: np.ndarray, S: np.ndarray) -> float:
+    """``eᵀS⁻¹e``; infinite when ``S`` is singular or the result is not finite."""
+    try:
+        d2 = float(e @ np.linalg.solve(S, e))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return d2 if np.isfinite(d2) else float("inf")
+
+
 def _symmetric(w: np.ndarray, u: np.ndarray, v: np.ndarray, n: int) -> csr_matrix:
     """The undirected graph as a directed one holding both directions: searched with ``directed=True``, scipy
     does not transpose it at every search (185 against 112 µs a search on 1,200 poses)."""

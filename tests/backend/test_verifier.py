@@ -15,7 +15,7 @@ from backend.io.graphs import Edge, PoseGraph
 from backend.replay import wire_pose
 from backend.session import Session
 from backend.validation import parse_factors
-from backend.verification import ConsistencyConfig, ConsistencyVerifier, between_jacobians
+from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians
 from backend.verification.geometry import PathCovariance
 
 
@@ -288,6 +288,60 @@ def test_injection_properties(policy):
     if policy == "local":
         assert all(outliers.LOCAL_GAP[0] <= f.j - f.i <= outliers.LOCAL_GAP[1] for f in info.false)
     assert outliers.labelled_stream(g, policy, 7, 1)[1].false_closures == 7  # absolute count
+
+
+class _PosesView:
+    """A SessionView over fixed poses, with no factors (every gate is as weak as it gets)."""
+
+    def __init__(self, poses: dict[int, gtsam.Pose3]) -> None:
+        self.poses = poses
+
+    def pose_estimate(self, key: int) -> gtsam.Pose3:
+        return self.poses[key]
+
+    def predicted_pose(self, key: int) -> None:
+        return None
+
+    def pose_marginal_covariance(self, key: int) -> np.ndarray:
+        return np.eye(6) * 1e6
+
+    def relative_factors(self, start: int = 0) -> tuple[int, list]:
+        return start, []
+
+
+def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives():
+    """PCM's d² of two closures: the cycle z_i · T(b_i→b_j) · z_j⁻¹ · T(a_j→a_i), its covariance propagated from
+    both measurements' by numerical Jacobians; the stacked test equals the pairs one at a time."""
+    rng = np.random.default_rng(11)
+    poses = {k: _random_pose(rng) for k in range(8)}
+    ends = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 3), (1, 6), (5, 2)]
+    specs = parse_factors([_closure(a, b, gtsam.Pose3(), f"c{m}") for m, (a, b) in enumerate(ends)])
+    candidates, covs = [], []
+    for m, ((a, b), spec) in enumerate(zip(ends, specs, strict=True)):
+        L = np.diag(rng.uniform(0.005, 0.05, 6)) @ np.linalg.qr(rng.normal(size=(6, 6)))[0]
+        covs.append(L @ L.T)
+        z = poses[a].between(poses[b]).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * 0.01))
+        candidates.append(Candidate(m, spec, a, b, z, gtsam.noiseModel.Gaussian.Covariance(covs[-1])))
+    verifier = ConsistencyVerifier()
+    verifier.decide(candidates, _PosesView(poses))
+    pairs = [(i, j) for i in candidates for j in candidates if i.index < j.index]
+    stacked = verifier._pairs_d2(pairs)
+    for (i, j), d2 in zip(pairs, stacked, strict=True):
+        B = poses[i.key_to].between(poses[j.key_to])
+        A = poses[j.key_from].between(poses[i.key_from])
+
+        def cycle(d_i, d_j, i=i, j=j, A=A, B=B):
+            z_i = i.T_from_to.compose(gtsam.Pose3.Expmap(d_i))
+            z_j = j.T_from_to.compose(gtsam.Pose3.Expmap(d_j))
+            return gtsam.Pose3.Logmap(z_i.compose(B).compose(z_j.inverse()).compose(A))
+
+        eps, zero = 1e-6, np.zeros(6)
+        J_i = np.column_stack([(cycle(eps * u, zero) - cycle(-eps * u, zero)) / (2 * eps) for u in np.eye(6)])
+        J_j = np.column_stack([(cycle(zero, eps * u) - cycle(zero, -eps * u)) / (2 * eps) for u in np.eye(6)])
+        S = J_i @ covs[i.index] @ J_i.T + J_j @ covs[j.index] @ J_j.T
+        e = cycle(zero, zero)
+        assert d2 == pytest.approx(float(e @ np.linalg.solve(S, e)), rel=0.05)  # first order in |e| ~ 0.02
+        assert d2 == pytest.approx(verifier.pair_consistent(i, j)[1], rel=1e-12)
 
 
 def test_group_closures_are_mutually_consistent():
