@@ -620,19 +620,26 @@ class Session:
         raise OptimizationError(f"GTSAM could not solve {what}; the session keeps its earlier state: "
                                 f"{' '.join(str(failure).split())[:300]}")
 
-    def _newest_last(self, values: gtsam.Values) -> gtsam.KeyGroupMap:
-        """Ordering constraint for seeding a smoother in one batch: each robot's newest poses are eliminated
-        last, at the root, where the incremental updates to come will touch them. Without it COLAMD may bury
-        them deep in the tree and every later update re-eliminates far more (garage: 1.9x slower after a
-        re-seed)."""
-        constrained = gtsam.KeyGroupMap()
+    def _newest_last(self, values: gtsam.Values | None = None) -> gtsam.KeyGroupMap:
+        """Ordering constraint that keeps each robot's newest poses (of ``values``, else of the smoother) last,
+        at the root of the Bayes tree, where the incremental updates to come will touch them.
+
+        - Seeding a smoother in one batch: without it COLAMD may bury them deep in the tree and every later
+          update re-eliminates far more (garage: 1.9x slower after a re-seed).
+        - An update without new variables (a verifier's review, a retraction): iSAM2 would move the new factors'
+          variables, old poses, to the root instead. Measured on manhattan random 100 %: such updates made
+          incremental Cholesky fail 33 times (each a batch re-seed, 5.1 s of a 20 s stream); constrained, none."""
+        return _last(self._newest_keys(values.exists if values is not None else self._isam.valueExists))
+
+    def _newest_keys(self, exists: Callable[[int], bool]) -> list[int]:
+        keys = []
         for robot, state in self._robots.items():
             for index in state.indices[-NEWEST_LAST:]:
                 pose_key = PoseKey(robot, index)
                 for key in (self.codec.pose(pose_key), self.codec.velocity(pose_key), self.codec.bias(pose_key)):
-                    if values.exists(key):
-                        constrained.insert2(key, 1)
-        return constrained
+                    if exists(key):
+                        keys.append(key)
+        return keys
 
     def _settle(self, created: int) -> None:
         """A batch that creates several poses brings them in at predicted (dead-reckoned) values, and one iSAM2
@@ -699,6 +706,10 @@ class Session:
 
     def _isam_update(self, update: Update, constrained: gtsam.KeyGroupMap | None = None) -> gtsam.ISAM2Result:
         remove = [r.slot for r in update.removed]
+        if constrained is None and update.values.empty() and (update.factors.size() or remove):
+            if update.root is None:
+                update.root = self._newest_keys(self._isam.valueExists)
+            constrained = _last(update.root) if update.root else None
         if update.relinearize:
             result = self._isam.update(update.factors, update.values, remove, constrained, None, None, True)
         else:
@@ -829,6 +840,14 @@ class Session:
             raise ConflictError(
                 f"retracting factor {record.spec.id!r} would leave {len(orphans)} pose(s) such as {example} "
                 "without a prior or a chain of relative factors to one", field="id")
+
+
+def _last(keys: list[int]) -> gtsam.KeyGroupMap:
+    """iSAM2's ``constrainedKeys``: ``keys`` in the last group (eliminated last, at the root)."""
+    constrained = gtsam.KeyGroupMap()
+    for key in keys:
+        constrained.insert2(key, 1)
+    return constrained
 
 
 def _copy_value(source: gtsam.Values, target: gtsam.Values, key: int) -> None:

@@ -674,6 +674,25 @@ class _Scripted(Verifier):
         return [Decision(c, Status.ACCEPTED, "scripted late acceptance") for c in ready]
 
 
+def _root_frontals(isam: gtsam.ISAM2) -> set[int]:
+    """The keys of the Bayes tree's root clique (the first clique of ``ISAM2.dot``, labelled by raw key)."""
+    label = isam.dot(str).split('[label="', 1)[1].split('"', 1)[0]
+    return {int(k) for k in label.split(":")[0].replace(",", " ").split()}
+
+
+def test_an_update_without_new_poses_keeps_the_newest_poses_at_the_root():
+    """A closure accepted at the review enters in an update of its own, between old poses; iSAM2 would make
+    them the root of the Bayes tree, and every later batch would re-eliminate the path from the newest poses to
+    them (on manhattan this made incremental Cholesky fail 33 times)."""
+    s = Session(verifier=_Scripted())
+    s.apply([prior("a/0")] + [between(f"a/{i}", f"a/{i + 1}", STEP) for i in range(12)])
+    s.apply([loop("a/6", "a/0", LOOP_T, source="later", id="w")])
+    assert [d.status for d in s.decisions] == ["pending", "accepted"]
+    root = _root_frontals(s._isam)
+    assert s.codec.pose(PoseKey("a", 12)) in root
+    assert not root & {s.codec.pose(PoseKey("a", 0)), s.codec.pose(PoseKey("a", 6))}
+
+
 def test_a_rejected_closure_is_logged_but_not_in_the_graph():
     s = Session(verifier=_Scripted())
     s.apply([prior("a/0")] + [between(f"a/{i}", f"a/{i + 1}", STEP) for i in range(3)])
