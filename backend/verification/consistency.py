@@ -28,7 +28,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 6. Calibration: every χ² test but the pairwise one is taken over σ0², the variance factor of the stated
    covariances, estimated from the innovations of accepted closures (``calibration_quantile``; clipped to
    ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
-   false closures its data rules out. Before the first loop closes there is nothing to calibrate with.
+   false closures its data rules out. Before the first loop closes there is nothing to calibrate with. While
+   provisional groups stand, an innovation is measured against the measurements without them: a false group
+   bends the estimate, and true closures measured on it would loosen σ0² until more false groups pass.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
@@ -98,6 +100,11 @@ class ConsistencyConfig(BaseModel):
     calibration_quantile: float = Field(default=0.9, gt=0, lt=1, description="σ0² matches this quantile of the "
                                         "accepted innovations to χ²'s: above the median, since path bounds make "
                                         "their tail heavier than χ²'s (manhattan: q0.99/q0.5 = 21 against 4.8).")
+    calibrate_without_groups: bool = Field(default=True, description="While provisional groups stand, σ0² takes "
+                                           "each closure's d² against the measurements without them (and without "
+                                           "it), not against the estimate they bend. Measured on garage "
+                                           "local-group 50 %: against the estimate σ0² read 0.24 at pose 700 (it "
+                                           "is 1e-3) and 72 false closures stood; without the groups, 0.")
     calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
     settled_min_samples: int = Field(default=100, ge=1, description="Accepted closures σ0² must rest on to be "
                                      "settled. Groups confirmed before are judged once more when it is: measured "
@@ -327,11 +334,18 @@ class ConsistencyVerifier(Verifier):
     def _calibrate(self, entry: _Entry) -> None:
         """σ0²: a quantile of accepted innovations over χ²'s (``calibration_quantile``). Innovations of true
         closures on a graph whose covariances are k times too large are k times too small (intel: 1/50), so an
-        uncalibrated gate passes a false closure that a calibrated one refuses."""
+        uncalibrated gate passes a false closure that a calibrated one refuses. While provisional groups stand,
+        the innovation is taken against the measurements without them (``calibrate_without_groups``)."""
         if not self.config.calibrate or not np.isfinite(entry.raw_d2):
             return
+        raw = entry.raw_d2
+        if self._groups and self.config.calibrate_without_groups:
+            d2 = self._cycle_d2(entry, self._provisional_edges() + [entry.edge])
+            if d2 is None or not np.isfinite(d2):
+                return
+            raw = d2 * self.variance_factor  # uncalibrated
         q = self.config.calibration_quantile
-        self._units.append(entry.raw_d2 / _chi2_quantile(q, entry.dof))
+        self._units.append(raw / _chi2_quantile(q, entry.dof))
         if len(self._units) >= self.config.calibration_min_samples:
             self.variance_factor = float(np.clip(self._window_quantile(q), self.config.min_variance_factor, 1.0))
 

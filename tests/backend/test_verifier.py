@@ -416,14 +416,16 @@ def test_variance_factor_calibrates_a_pessimistic_graph():
 
 
 def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
-    """sphere2500 (GTSAM's file), local-group 100 %, its first 700 poses: two false groups near the start are
-    confirmed while σ0² rests on 20 closures and reads 0.98; once it rests on 100 (0.14) they no longer fit the
-    measurements without them and are retracted. Judged only at confirmation, 25 of them stay (measured)."""
+    """sphere2500 (GTSAM's file), local-group 100 %, its first 700 poses, σ0² measured on the estimate: two false
+    groups near the start are confirmed while σ0² rests on 20 closures and reads 0.98; once it rests on 100
+    (0.14) they no longer fit the measurements without them and are retracted. Judged only at confirmation, 25
+    of them stay (measured). With σ0² measured without the provisional groups (the default) no false group is
+    confirmed early on this stream."""
     from backend import catalogue
 
     graph = catalogue.load_graph("sphere2500")
     batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
-    session = _run(batches[:700])
+    session = _run(batches[:700], ConsistencyVerifier(ConsistencyConfig(calibrate_without_groups=False)))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
     assert session.verifier.settled and not session.verifier._early
@@ -433,8 +435,25 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
 
 
-def test_false_closures_carried_by_a_true_group_are_refuted_on_their_own():
-    """garage (GTSAM's parking-garage.g2o), local-group 10 %, its first 760 poses: before σ0² is known (it settles
+def test_the_variance_factor_is_measured_without_the_provisional_groups(shared_datasets):
+    """garage (parking-garage.g2o, from the shared datasets), local-group 50 %, its first 700 poses: false groups are accepted
+    from pose 71 on, before any true closure, and bend the map. Measured on that estimate, the true closures that
+    follow set σ0² to 0.24 (garage's is 1e-3) and 72 false closures stand; measured against the odometry and the
+    confirmed closures, σ0² is 1e-3 and every false group is refuted."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("garage")
+    batches, _ = outliers.labelled_stream(graph, "local-group", 0.5, 1)
+    session = _run(batches[:700])
+    status = _status(session)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    assert session.verifier.variance_factor < 0.01
+    trues = [v for k, v in status.items() if outliers.is_true(k)]
+    assert sum(v == "accepted" for v in trues) >= 0.85 * len(trues)
+
+
+def test_false_closures_carried_by_a_true_group_are_refuted_on_their_own(shared_datasets):
+    """garage (parking-garage.g2o, from the shared datasets), local-group 10 %, its first 760 poses: before σ0² is known (it settles
     at 1e-3) the uncalibrated pairwise test lets true closures join false groups (24 true and 20 false in one);
     the group's median d² is a true one's and fits, while each false one, on its own, fails against the
     measurements without the groups (620-820 once σ0² settles). Judged only by the median, 25 false closures of
