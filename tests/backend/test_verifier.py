@@ -436,7 +436,7 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
 
 
 def test_the_variance_factor_is_measured_without_the_provisional_groups(shared_datasets):
-    """garage (parking-garage.g2o, from the shared datasets), local-group 50 %, its first 700 poses: false groups are accepted
+    """garage (shared parking-garage.g2o), local-group 50 %, first 700 poses: false groups are accepted
     from pose 71 on, before any true closure, and bend the map. Measured on that estimate, the true closures that
     follow set σ0² to 0.24 (garage's is 1e-3) and 72 false closures stand; measured against the odometry and the
     confirmed closures, σ0² is 1e-3 and every false group is refuted."""
@@ -453,7 +453,7 @@ def test_the_variance_factor_is_measured_without_the_provisional_groups(shared_d
 
 
 def test_false_closures_carried_by_a_true_group_are_refuted_on_their_own(shared_datasets):
-    """garage (parking-garage.g2o, from the shared datasets), local-group 10 %, its first 760 poses: before σ0² is known (it settles
+    """garage (shared parking-garage.g2o), local-group 10 %, first 760 poses: before σ0² is known (it settles
     at 1e-3) the uncalibrated pairwise test lets true closures join false groups (24 true and 20 false in one);
     the group's median d² is a true one's and fits, while each false one, on its own, fails against the
     measurements without the groups (620-820 once σ0² settles). Judged only by the median, 25 false closures of
