@@ -103,5 +103,5 @@ class Update:
     removed: list[FactorRecord] = field(default_factory=list)
     relinearize: bool = False  # force relinearisation of every variable past the threshold
     # keys iSAM2 eliminates last in an update without new variables: fixed at its first run, so a replay orders
-    # the Bayes tree as the live smoother did (see Session._newest_last)
+    # the Bayes tree as the live smoother did (see Session._isam_update)
     root: list[int] | None = None

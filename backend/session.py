@@ -620,18 +620,15 @@ class Session:
         raise OptimizationError(f"GTSAM could not solve {what}; the session keeps its earlier state: "
                                 f"{' '.join(str(failure).split())[:300]}")
 
-    def _newest_last(self, values: gtsam.Values | None = None) -> gtsam.KeyGroupMap:
-        """Ordering constraint that keeps each robot's newest poses (of ``values``, else of the smoother) last,
-        at the root of the Bayes tree, where the incremental updates to come will touch them.
-
-        - Seeding a smoother in one batch: without it COLAMD may bury them deep in the tree and every later
-          update re-eliminates far more (garage: 1.9x slower after a re-seed).
-        - An update without new variables (a verifier's review, a retraction): iSAM2 would move the new factors'
-          variables, old poses, to the root instead. Measured on manhattan random 100 %: such updates made
-          incremental Cholesky fail 33 times (each a batch re-seed, 5.1 s of a 20 s stream); constrained, none."""
-        return _last(self._newest_keys(values.exists if values is not None else self._isam.valueExists))
+    def _newest_last(self, values: gtsam.Values) -> gtsam.KeyGroupMap:
+        """Ordering constraint for seeding a smoother in one batch: each robot's newest poses are eliminated
+        last, at the root, where the incremental updates to come will touch them. Without it COLAMD may bury
+        them deep in the tree and every later update re-eliminates far more (garage: 1.9x slower after a
+        re-seed)."""
+        return _last(self._newest_keys(values.exists))
 
     def _newest_keys(self, exists: Callable[[int], bool]) -> list[int]:
+        """Each robot's ``NEWEST_LAST`` newest poses (and their IMU states) for which ``exists``."""
         keys = []
         for robot, state in self._robots.items():
             for index in state.indices[-NEWEST_LAST:]:
@@ -707,6 +704,9 @@ class Session:
     def _isam_update(self, update: Update, constrained: gtsam.KeyGroupMap | None = None) -> gtsam.ISAM2Result:
         remove = [r.slot for r in update.removed]
         if constrained is None and update.values.empty() and (update.factors.size() or remove):
+            # Without new variables (a review's closures, a retraction) iSAM2 would root the Bayes tree at the new
+            # factors' old poses. Measured on manhattan random 100 %: incremental Cholesky then failed 33 times (a
+            # batch re-seed each, 5.1 s of a 20 s stream); with the newest poses kept at the root, none.
             if update.root is None:
                 update.root = self._newest_keys(self._isam.valueExists)
             constrained = _last(update.root) if update.root else None
