@@ -56,10 +56,32 @@ def mahalanobis2_one(e: np.ndarray, S: np.ndarray) -> float:
     return d2 if np.isfinite(d2) else float("inf")
 
 
-def _symmetric(w: np.ndarray, u: np.ndarray, v: np.ndarray, n: int) -> csr_matrix:
-    """The undirected graph as a directed one holding both directions: searched with ``directed=True``, scipy
-    does not transpose it at every search (185 against 112 µs a search on 1,200 poses)."""
-    return csr_matrix((np.concatenate((w, w)), (np.concatenate((u, v)), np.concatenate((v, u)))), shape=(n, n))
+class _Entries:
+    """Both directions of every factor (the undirected graph as a directed one: searched with ``directed=True``,
+    scipy does not transpose it at every search, 185 against 112 µs a search on 1,200 poses), kept sorted by
+    (row, column) so that the CSR matrix of any set of factors is a mask away. Building it from COO sorts all
+    entries each time: 0.16 ms on intel, where a stream builds it about 1,000 times."""
+
+    def __init__(self) -> None:
+        self._keys = np.zeros(0, dtype=np.int64)  # row << 32 | column, ascending
+        self._edges = np.zeros(0, dtype=np.int64)  # the factor of each entry
+        self._new: list[tuple[int, int]] = []  # (key, factor) added since the last merge
+
+    def add(self, u: int, v: int, edge: int) -> None:
+        self._new += [(u << 32 | v, edge), (v << 32 | u, edge)]
+
+    def csr(self, on: np.ndarray, w: np.ndarray, n: int) -> csr_matrix:
+        """The ``n``-node graph of the factors ``on`` (at most one per pair of nodes) weighted ``w``: the same
+        matrix as scipy's COO to CSR conversion (canonical: columns ascending within a row)."""
+        if self._new:
+            keys, edges = np.array(sorted(self._new), dtype=np.int64).T
+            at = np.searchsorted(self._keys, keys, side="right")
+            self._keys, self._edges = np.insert(self._keys, at, keys), np.insert(self._edges, at, edges)
+            self._new = []
+        mask = on[self._edges]
+        keys, edges = self._keys[mask], self._edges[mask]
+        indptr = np.searchsorted(keys >> 32, np.arange(n + 1)).astype(np.int32)
+        return csr_matrix((w[edges], (keys & 0xFFFFFFFF).astype(np.int32), indptr), shape=(n, n))
 
 
 #: The first search from a source stops at this many times the graph's mean factor weight, and each further one
@@ -110,6 +132,7 @@ class PathCovariance:
         self._active: list[bool] = []
         self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
         self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
+        self._entries = _Entries()
         self.version = 0  # bumps when a path between existing poses can change (not for a new leaf)
         self._csr: tuple[int, int, csr_matrix] | None = None
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -161,6 +184,7 @@ class PathCovariance:
         self._z.append(z)
         self._active.append(True)
         self._pair_edges.setdefault((min(u, v), max(u, v)), []).append(edge)
+        self._entries.add(u, v, edge)
         if (u, v) not in self._pair:
             self._pair[(u, v)] = self._pair[(v, u)] = edge
             self._on[edge] = True
@@ -232,8 +256,7 @@ class PathCovariance:
         m = self._n_edges
         if self._csr is None or self._csr[0] != self.version or (nodes is not None and nodes > self._csr[1]):
             n = len(self._keys)
-            on = self._on[:m]
-            self._csr = (self.version, n, _symmetric(self._w[:m][on], self._u[:m][on], self._v[:m][on], n))
+            self._csr = (self.version, n, self._entries.csr(self._on[:m], self._w, n))
         return self._csr[2]
 
     def _built(self) -> int:
@@ -319,7 +342,7 @@ class PathCovariance:
                 if other is not None:
                     on[other] = True
                     pair[(u, v)] = pair[(v, u)] = other
-            graph = _symmetric(self._w[:m][on], self._u[:m][on], self._v[:m][on], len(self._keys))
+            graph = self._entries.csr(on, self._w, len(self._keys))
             self._masked[hidden] = (graph, {**self._pair, **pair} if pair else self._pair, {})
         graph, pair, trees = self._masked[hidden]
         return _grown(graph, b, a, trees), pair

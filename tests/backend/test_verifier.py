@@ -242,6 +242,37 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
         assert np.array_equal(paths._C[e], world_covariance(moved[v], covs[e]))
 
 
+def test_path_graph_is_scipys_csr_of_the_active_factors():
+    """The path graph kept sorted as factors come and go is, bit for bit, scipy's COO to CSR conversion of the
+    active factors in both directions (so Dijkstra settles nodes, and breaks ties, as it did on that matrix)."""
+    from scipy.sparse import csr_matrix
+
+    rng = np.random.default_rng(5)
+    n = 80
+    poses = {k: _random_pose(rng) for k in range(n)}
+    paths = PathCovariance()
+    pairs = [(k, k + 1) for k in range(n - 1)]
+    for step in range(300):
+        if step % 3 == 0 and paths._n_edges > n:  # retract or re-admit a closure
+            paths.set_active(int(rng.integers(n - 1, paths._n_edges)), bool(rng.integers(2)))
+        else:  # a closure, sometimes a second factor between the same two poses
+            u, v = pairs[int(rng.integers(len(pairs)))] if step % 7 == 0 else sorted(rng.choice(n, 2, replace=False))
+            paths.add(int(u), int(v), np.eye(6) * rng.uniform(0.1, 2), poses[int(v)], gtsam.Pose3())
+            pairs.append((u, v))
+        if step % 10 == 0:
+            for k in range(n - 1):
+                if not paths.has_edge(k, k + 1):
+                    paths.add(k, k + 1, np.eye(6), poses[k + 1], gtsam.Pose3())
+            m = paths._n_edges
+            on = paths._on[:m]
+            u, v, w = paths._u[:m][on], paths._v[:m][on], paths._w[:m][on]
+            want = csr_matrix((np.concatenate((w, w)), (np.concatenate((u, v)), np.concatenate((v, u)))),
+                              shape=(len(paths._keys),) * 2)
+            got = paths._graph()
+            for field in ("indptr", "indices", "data"):
+                assert np.array_equal(getattr(got, field), getattr(want, field)), field
+
+
 def test_variance_factor_window_quantile_is_numpys():
     """σ0²'s sliding-window quantile, kept sorted incrementally, is the very float ``np.quantile`` gives."""
     from backend.verification.consistency import linear_quantile
