@@ -340,7 +340,11 @@ class ConsistencyVerifier(Verifier):
             return
         raw = entry.raw_d2
         if self._groups and self.config.calibrate_without_groups:
-            d2 = self._cycle_d2(entry, self._provisional_edges() + [entry.edge])
+            prov = self._provisional_edges()
+            c = entry.candidate
+            if not set(prov).intersection(self._paths.path_edges(c.key_from, c.key_to)):
+                prov = []  # the lightest path avoids them: the same path, searched already, without a mask
+            d2 = self._cycle_d2(entry, prov)
             if d2 is None or not np.isfinite(d2):
                 return
             raw = d2 * self.variance_factor  # uncalibrated
@@ -458,12 +462,12 @@ class ConsistencyVerifier(Verifier):
         c = entry.candidate
         decision = self._set(entry, Status.ACCEPTED,
                              f"{_who(c)}: {why}; behind a {kernel.name} kernel (k={kernel.parameter:g})", kernel)
+        if entry.group is None:  # a provisional group must not calibrate the test that will judge it
+            self._calibrate(entry)  # before it joins the path graph: measured without itself
         self._link(entry, True)
         self._accepted.append(c.index)
         self._accepted_at.append((self._reviews, c.index))
-        if entry.group is None:  # a provisional group must not calibrate the test that will judge it
-            self._calibrate(entry)
-        else:
+        if entry.group is not None:
             self._groups[entry.group][1].append(c.index)
             self._groups_changed = True
         return decision

@@ -286,18 +286,27 @@ class PathCovariance:
 
     def _edges(self, a: int, b: int) -> list[int] | None:
         """The factors of the lightest path between nodes ``a`` and ``b`` (None if none)."""
+        steps = self._steps(a, b)
+        return None if steps is None else [e for e, _ in steps]
+
+    def _steps(self, a: int, b: int) -> list[tuple[int, int]] | None:
+        """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``, as :meth:`_path` walks it."""
         built = self._built()
         ends = self._anchor(a, built), self._anchor(b, built)
         if ends[0] is None or ends[1] is None:
             self._graph(max(a, b) + 1)  # a node off every chain: search the whole graph
-            steps = self._path(a, b)
-            return None if steps is None else [e for e, _ in steps]
+            return self._path(a, b)
         (qa, ea), (qb, eb) = ends
         if qa == qb and (ea or eb):  # one chain: the fresh ends meet on it (or at its anchor)
             common = set(ea) & set(eb)
-            return [e for e in ea + eb if e not in common]
-        steps = self._path(qa, qb)
-        return None if steps is None else ea + [e for e, _ in steps] + eb
+            ea, eb = [e for e in ea if e not in common], [e for e in eb if e not in common]
+            between: list[tuple[int, int]] | None = []
+        else:
+            between = self._path(qa, qb)
+        if between is None:
+            return None
+        # up a's chain from child to parent, then down b's from parent to child
+        return [(e, int(self._v[e])) for e in ea] + between + [(e, int(self._u[e])) for e in reversed(eb)]
 
     def _path(self, a: int, b: int, tree: tuple[np.ndarray, list] | None = None,
               pair: dict[tuple[int, int], int] | None = None) -> list[tuple[int, int]] | None:
@@ -367,8 +376,12 @@ class PathCovariance:
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
             return None
-        tree, pair = self._masked_tree(b, tuple(sorted(e for e in without if self._active[e])), a)
-        steps = self._path(a, b, tree, pair)
+        hidden = tuple(sorted(e for e in without if self._active[e]))
+        if hidden:
+            tree, pair = self._masked_tree(b, hidden, a)
+            steps = self._path(a, b, tree, pair)
+        else:  # the graph's own lightest path, on its cached searches
+            steps = self._steps(a, b)
         if steps is None:
             return None
         h = gtsam.Pose3()

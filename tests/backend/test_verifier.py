@@ -236,6 +236,23 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
         assert sum(np.trace(covs[e]) + 1e-12 for e in path) == pytest.approx(dist[a, b], rel=1e-12)
         W = paths.world(int(a), int(b))
         np.testing.assert_allclose(W, sum((paths._C[e] for e in path), np.zeros((6, 6))), rtol=1e-12, atol=1e-12)
+        # dead reckoning along the graph's own path: the composition along the same path searched afresh
+        h, W_h = paths.measured(int(a), int(b))
+        steps = paths._path(int(a), int(b), *paths._masked_tree(int(b), (), int(a)))
+        expected = gtsam.Pose3()
+        for e, node in steps:
+            expected = expected.compose(paths._z[e] if int(paths._u[e]) == node else paths._z[e].inverse())
+        assert [e for e, _ in steps] == path or len(path) == len(steps)  # ties aside, the same path
+        np.testing.assert_allclose(h.matrix(), expected.matrix(), atol=1e-9)
+        np.testing.assert_allclose(W_h, W, rtol=1e-12, atol=1e-12)
+    for k in range(n, n + 6):  # fresh poses on the chain, reached along it without a new search
+        poses[k] = poses[k - 1].compose(_random_pose(rng))
+        paths.add(k - 1, k, np.eye(6), poses[k], poses[k - 1].between(poses[k]))
+    for a, b in [(n + 5, 3), (2, n + 4), (n + 5, n + 1), (n + 2, n + 5)]:
+        h, _ = paths.measured(a, b)
+        np.testing.assert_allclose(h.matrix(), poses[a].between(poses[b]).matrix(), atol=1e-9)
+    edges += [(k - 1, k) for k in range(n, n + 6)]
+    covs += [np.eye(6)] * 6
     moved = {k: p.compose(_random_pose(rng)) for k, p in poses.items()}
     paths.refresh(moved.__getitem__)
     for e, (_, v) in enumerate(edges):
