@@ -61,7 +61,8 @@ from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
-from backend.verification.geometry import PathCovariance, mahalanobis2, mahalanobis2_one, relative_covariance
+from backend.verification.geometry import (PathCovariance, between_errors, mahalanobis2, mahalanobis2_one, pose_arrays,
+                                          relative_covariance)
 from backend.verification.robust import KernelName, make_kernel
 
 
@@ -186,6 +187,7 @@ class ConsistencyVerifier(Verifier):
         self._poses: dict[int, gtsam.Pose3] = {}
         self._pairs: dict[tuple[int, int], bool] = {}
         self._paths = PathCovariance()
+        self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
@@ -205,10 +207,11 @@ class ConsistencyVerifier(Verifier):
     def export_state(self) -> dict:
         state = dict(self.__dict__)
         state["_view"], state["_poses"], state["_marginals"], state["_sorted_window"] = None, {}, {}, None
+        state["_stacked"] = None
         return state
 
     def restore_state(self, state: object) -> None:
-        self.__dict__.update({"_sorted_window": None, **state})  # type: ignore[arg-type]
+        self.__dict__.update({"_sorted_window": None, "_stacked": None, **state})  # type: ignore[arg-type]
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -260,7 +263,8 @@ class ConsistencyVerifier(Verifier):
         full = self._reviews % self.config.full_check_every == 0
         if full:
             values = self._view.estimate()  # one solve for every pose, not one per pose
-            self._paths.refresh(values.atPose3)
+            self._stacked = pose_arrays(values)
+            self._paths.refresh(*self._stacked)
         if self._pending:
             changes += self._judge_pending()
         changes += self._fit_check(full)
@@ -756,6 +760,18 @@ class ConsistencyVerifier(Verifier):
         e = gtsam.Pose3.Logmap(c.T_from_to.between(self._pose(c.key_from).between(self._pose(c.key_to))))
         return float(e @ entry.info @ e) / (self.variance_factor if calibrated else 1.0)
 
+    def _residuals2(self, entries: list[_Entry]) -> np.ndarray:
+        """:meth:`_residual2` of many entries at once, at a full review (every pose stacked)."""
+        if not entries:
+            return np.zeros(0)
+        keys, R, t = self._stacked
+        ends = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
+        rows = np.searchsorted(keys, ends)
+        Z = np.array([e.candidate.T_from_to.matrix() for e in entries])
+        err = between_errors(R[rows[:, 0]], t[rows[:, 0]], R[rows[:, 1]], t[rows[:, 1]], Z[:, :3, :3], Z[:, :3, 3])
+        info = np.array([e.info for e in entries])
+        return np.einsum("ni,nij,nj->n", err, info, err) / self.variance_factor
+
     def _fit_check(self, full: bool) -> list[Decision]:
         changes = []
         horizon = self._reviews - self.config.recent_batches
@@ -768,11 +784,10 @@ class ConsistencyVerifier(Verifier):
                     break
                 recent.append(index)
             entries = [self._entries[i] for i in sorted(set(recent))]
-        for entry in entries:
-            if entry.status is not Status.ACCEPTED or entry.batch == self._reviews or (
-                    not full and entry.batch < horizon):
-                continue
-            r2 = self._residual2(entry)
+        entries = [e for e in entries if e.status is Status.ACCEPTED and e.batch != self._reviews and (
+            full or e.batch >= horizon)]
+        residuals = self._residuals2(entries) if full else [self._residual2(e) for e in entries]
+        for entry, r2 in zip(entries, residuals, strict=True):
             if r2 > self.retract_gate:
                 changes.append(self._set(entry, Status.RETRACTED,
                                          f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
@@ -782,10 +797,8 @@ class ConsistencyVerifier(Verifier):
 
     def _readmit(self) -> list[Decision]:
         changes = []
-        for entry in list(self._entries.values()):
-            if entry.status is not Status.RETRACTED or entry.refuted:
-                continue
-            r2 = self._residual2(entry)
+        entries = [e for e in self._entries.values() if e.status is Status.RETRACTED and not e.refuted]
+        for entry, r2 in zip(entries, self._residuals2(entries), strict=True):
             if r2 <= self.gate:
                 changes.append(self._set(entry, Status.ACCEPTED,
                                          f"{_who(entry.candidate)}: re-admitted: fits the estimate again, whitened "

@@ -56,6 +56,60 @@ def mahalanobis2_one(e: np.ndarray, S: np.ndarray) -> float:
     return d2 if np.isfinite(d2) else float("inf")
 
 
+def pose_arrays(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(keys, R_world_body (N, 3, 3), t_world_body (N, 3))`` of every Pose3 in ``values``, keys ascending (the
+    order GTSAM's Values iterate in): two C++ calls instead of one ``atPose3`` per pose."""
+    keys = np.array(list(gtsam.utilities.allPose3s(values).keys()), dtype=np.uint64)
+    M = gtsam.utilities.extractPose3(values)
+    return keys, M[:, :9].reshape(-1, 3, 3), M[:, 9:].copy()
+
+
+def adjoints(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """GTSAM's ``Pose3.AdjointMap`` (``[ω, v]`` order: ``[[R, 0], [t^R, R]]``) of stacked poses."""
+    Ad = np.zeros((len(R), 6, 6))
+    Ad[:, :3, :3] = Ad[:, 3:, 3:] = R
+    skew = np.zeros((len(R), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    Ad[:, 3:, :3] = skew @ R
+    return Ad
+
+
+def log_se3(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GTSAM's ``Pose3.Logmap`` (``[ω, v]``) of stacked poses, and which rows it does not cover: rotations near π
+    (trace within 1e-3 of -1), where GTSAM takes another branch. Agrees with GTSAM to 1e-14 below 0.1 rad, 1e-11
+    up to π (tested); worth it from a few dozen poses on (numpy's fixed cost is ~50 µs a call)."""
+    tr = np.trace(R, axis1=1, axis2=2)
+    tr_3 = tr - 3.0
+    theta = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    with np.errstate(invalid="ignore", divide="ignore"):  # both branches are evaluated
+        magnitude = np.where(tr_3 < -1e-6, theta / (2.0 * np.sin(theta)), 0.5 - tr_3 / 12.0 + tr_3 * tr_3 / 60.0)
+    w = magnitude[:, None] * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]],
+                                      axis=1)
+    angle = np.linalg.norm(w, axis=1)
+    small = angle < 1e-10
+    a = np.where(small, 1.0, angle)
+    wt = np.cross(w, t)
+    c = (1.0 - 0.5 * a / np.tan(0.5 * a)) / a**2  # J_l⁻¹(ω)·t = t - ½ω×t + c·ω×(ω×t)
+    v = np.where(small[:, None], t, t - 0.5 * wt + c[:, None] * np.cross(w, wt))
+    return np.concatenate([w, v], axis=1), tr + 1.0 < 1e-3
+
+
+def between_errors(R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.ndarray, R_z: np.ndarray,
+                   t_z: np.ndarray) -> np.ndarray:
+    """``Log(z⁻¹ T_a⁻¹ T_b)`` of stacked poses (GTSAM's ``BetweenFactor`` error), GTSAM's own where
+    :func:`log_se3` does not cover a row."""
+    R_zt = np.swapaxes(R_z, 1, 2)
+    R_ab = np.swapaxes(R_a, 1, 2) @ R_b
+    t_ab = np.einsum("nji,nj->ni", R_a, t_b - t_a)
+    R = R_zt @ R_ab
+    t = np.einsum("nij,nj->ni", R_zt, t_ab - t_z)
+    e, uncovered = log_se3(R, t)
+    for k in np.flatnonzero(uncovered):
+        e[k] = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R[k]), t[k]))
+    return e
+
+
 class _Entries:
     """Both directions of every factor (the undirected graph as a directed one: searched with ``directed=True``,
     scipy does not transpose it at every search, 185 against 112 µs a search on 1,200 poses), kept sorted by
@@ -127,7 +181,7 @@ class PathCovariance:
         self._parent_edge: list[int] = []
         self._tails: list[int] = []
         self._H: list[gtsam.Pose3] = []  # dead reckoning along its chain from the chain's first node
-        self._cov: list[np.ndarray] = []  # factor covariance, its own frame
+        self._cov = np.zeros((1024, 6, 6))  # factor covariance, its own frame
         self._z: list[gtsam.Pose3] = []  # factor measurement, T_u⁻¹ T_v
         self._active: list[bool] = []
         self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
@@ -172,6 +226,7 @@ class PathCovariance:
             self._w = np.concatenate([self._w, np.zeros(grow)])
             self._on = np.concatenate([self._on, np.zeros(grow, dtype=bool)])
             self._C = np.concatenate([self._C, np.zeros((grow, 6, 6))])
+            self._cov = np.concatenate([self._cov, np.zeros((grow, 6, 6))])
         self._n_edges += 1
         self._u[edge], self._v[edge] = u, v
         self._w[edge] = float(np.trace(cov)) + 1e-12
@@ -180,7 +235,7 @@ class PathCovariance:
             self._parent_edge[v] = edge
             self._P[v] = self._P[u] + self._C[edge]
             self._H[v] = self._H[u].compose(z)
-        self._cov.append(cov)
+        self._cov[edge] = cov
         self._z.append(z)
         self._active.append(True)
         self._pair_edges.setdefault((min(u, v), max(u, v)), []).append(edge)
@@ -236,18 +291,23 @@ class PathCovariance:
         self._on[rep] = self._active[rep]
         self.version += 1
 
-    def refresh(self, estimate: Callable[[int], gtsam.Pose3]) -> None:
-        """Re-express every factor's world covariance at the current estimate (one adjoint per pose, one
-        stacked product for all factors: the same numbers as :func:`world_covariance` factor by factor)."""
+    def refresh(self, keys: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
+        """Re-express every factor's world covariance at the estimate given stacked (:func:`pose_arrays`: keys
+        ascending, ``R_world_body``, ``t_world_body``), and the chains' prefix sums with them."""
         m = self._n_edges
         if not m:
             return
-        nodes, at = np.unique(self._v[:m], return_inverse=True)
-        Ad = np.array([estimate(self._keys[int(n)]).AdjointMap() for n in nodes])[at]
-        self._C[:m] = Ad @ np.asarray(self._cov) @ np.swapaxes(Ad, 1, 2)
-        for node, edge in enumerate(self._parent_edge):  # parents precede their children
-            if edge >= 0:
-                self._P[node] = self._P[int(self._u[edge])] + self._C[edge]
+        rows = np.searchsorted(keys, np.array(self._keys, dtype=np.uint64)[self._v[:m]])
+        Ad = adjoints(R[rows], t[rows])
+        self._C[:m] = Ad @ self._cov[:m] @ np.swapaxes(Ad, 1, 2)
+        chain = np.array(self._chain)
+        parent = np.array(self._parent_edge)
+        order = np.argsort(chain, kind="stable")  # by chain, each in node order: a chain's first node starts it
+        starts = np.flatnonzero(np.r_[True, chain[order][1:] != chain[order][:-1]])
+        for first, end in zip(starts, np.r_[starts[1:], len(order)], strict=True):
+            nodes = order[first + 1:end]  # every node but its chain's first has its parent edge
+            if len(nodes):
+                self._P[nodes] = np.cumsum(self._C[parent[nodes]], axis=0)
 
     def _graph(self, nodes: int | None = None) -> csr_matrix:
         """The graph Dijkstra searches, rebuilt when a path between existing nodes may change (``version``) or

@@ -205,6 +205,37 @@ def test_path_bound_is_conservative_against_the_joint_marginal():
         assert np.linalg.eigvals(np.linalg.solve(exact, bound)).real.min() >= 0.99
 
 
+def test_stacked_pose_algebra_is_gtsams():
+    """Stacked poses, adjoints and between-factor errors agree with GTSAM's own, pose by pose, on random SE(3)
+    from tiny rotations to rotations near π (where GTSAM's own Logmap takes over)."""
+    from backend.verification.geometry import adjoints, between_errors, pose_arrays
+
+    rng = np.random.default_rng(11)
+    values = gtsam.Values()
+    for scale in (1e-12, 1e-7, 1e-3, 0.3, 1.5, 3.0):
+        for _ in range(40):
+            values.insert(gtsam.symbol("x", len(values.keys())), gtsam.Pose3.Expmap(
+                np.r_[rng.normal(size=3) * scale, rng.normal(size=3) * 10]))
+    values.insert(gtsam.symbol("v", 0), np.zeros(3))  # not a pose: left out
+    keys, R, t = pose_arrays(values)
+    assert len(keys) == 240 and list(keys) == sorted(keys)
+    poses = [values.atPose3(int(k)) for k in keys]
+    np.testing.assert_array_equal(R, [p.rotation().matrix() for p in poses])
+    np.testing.assert_array_equal(t, [p.translation() for p in poses])
+    np.testing.assert_allclose(adjoints(R, t), [p.AdjointMap() for p in poses], rtol=0, atol=1e-12)
+    a, b = rng.permutation(240), rng.permutation(240)
+    z = [poses[i].between(poses[j]).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * s))
+         for i, j, s in zip(a, b, np.repeat([1e-9, 1e-4, 0.1, 1.0, 2.0, 3.1], 40), strict=True)]
+    Z = np.array([zz.matrix() for zz in z])
+    e = between_errors(R[a], t[a], R[b], t[b], Z[:, :3, :3], Z[:, :3, 3])
+    want = [gtsam.Pose3.Logmap(zz.between(poses[i].between(poses[j]))) for i, j, zz in zip(a, b, z, strict=True)]
+    np.testing.assert_allclose(e, want, rtol=0, atol=1e-8)
+    near_pi = gtsam.Pose3(gtsam.Rot3.Rz(np.pi - 1e-6), np.ones(3))  # GTSAM's branch, not the stacked formula
+    e = between_errors(np.eye(3)[None], np.zeros((1, 3)), near_pi.rotation().matrix()[None],
+                       near_pi.translation()[None], np.eye(3)[None], np.zeros((1, 3)))
+    np.testing.assert_allclose(e[0], gtsam.Pose3.Logmap(near_pi), atol=1e-12)
+
+
 @pytest.mark.parametrize("radius", [32.0, 0.05])  # bounded searches grown from a radius that reaches all or little
 def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
     """Paths weigh what an undirected Dijkstra says they weigh; a refresh re-expresses each factor exactly as
@@ -213,7 +244,7 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
     from scipy.sparse.csgraph import dijkstra
 
     from backend.verification import geometry
-    from backend.verification.geometry import world_covariance
+    from backend.verification.geometry import pose_arrays, world_covariance
 
     monkeypatch.setattr(geometry, "FIRST_RADIUS", radius)
     rng = np.random.default_rng(3)
@@ -253,10 +284,17 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
         np.testing.assert_allclose(h.matrix(), poses[a].between(poses[b]).matrix(), atol=1e-9)
     edges += [(k - 1, k) for k in range(n, n + 6)]
     covs += [np.eye(6)] * 6
-    moved = {k: p.compose(_random_pose(rng)) for k, p in poses.items()}
-    paths.refresh(moved.__getitem__)
+    moved = gtsam.Values()
+    for k, p in poses.items():
+        moved.insert(k, p.compose(_random_pose(rng)))
+    paths.refresh(*pose_arrays(moved))
     for e, (_, v) in enumerate(edges):
-        assert np.array_equal(paths._C[e], world_covariance(moved[v], covs[e]))
+        np.testing.assert_allclose(paths._C[e], world_covariance(moved.atPose3(v), covs[e]), rtol=1e-12, atol=1e-12)
+    chain = {k: k for k in range(n - 1)} | {k: len(edges) - 6 + k - (n - 1) for k in range(n - 1, n + 5)}  # k->k+1
+    # (pose 0 is a chain of its own: the first factor creates both of its poses)
+    for a, b in [(1, 2), (3, 40), (1, n + 5), (n - 2, n + 3)]:  # the chain's prefix sums follow the refresh
+        np.testing.assert_allclose(paths.chain_world(a, b), sum(paths._C[chain[k]] for k in range(a, b)),
+                                   rtol=1e-12, atol=1e-12)
 
 
 def test_path_graph_is_scipys_csr_of_the_active_factors():
