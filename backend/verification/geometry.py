@@ -162,6 +162,37 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
     return dist, trees[source][1]
 
 
+#: Graphs without some factors kept for reuse (each holds its shortest-path trees, at most MASKED_TREES).
+MASKED_GRAPHS = 4
+MASKED_TREES = 64
+
+
+class _Masked:
+    """A graph without some factors: its CSR matrix, the factor each pair of poses is searched along, the
+    shortest-path trees searched in it per source, and what it was built from (which factors, how many nodes)."""
+
+    def __init__(self, graph: csr_matrix, pair: dict[tuple[int, int], int], trees: dict, on: np.ndarray,
+                 nodes: int) -> None:
+        self.graph, self.pair, self.trees, self.on, self.nodes = graph, pair, trees, on, nodes
+
+    def keeps(self, on: np.ndarray, paths: PathCovariance) -> bool:
+        """Whether a search of the factors ``on`` finds in this graph what it would find in a new one: the same
+        factors, and any added since only extend chains by new poses (reached along them, never through them)."""
+        m = len(self.on)
+        if len(on) < m or not np.array_equal(on[:m], self.on):
+            return False
+        return all(paths._v[e] >= self.nodes and paths._parent_edge[paths._v[e]] == e
+                   for e in (np.flatnonzero(on[m:]) + m).tolist())
+
+
+def _joined(ea: list[int], between: list[tuple[int, int]] | None, eb: list[int], u: np.ndarray, v: np.ndarray
+            ) -> list[tuple[int, int]] | None:
+    """Steps up a's chain from child to parent, then ``between``, then down b's from parent to child."""
+    if between is None:
+        return None
+    return [(e, int(v[e])) for e in ea] + between + [(e, int(u[e])) for e in reversed(eb)]
+
+
 class PathCovariance:
     """Relative factors (odometry, accepted closures) as an undirected graph with world-frame covariances."""
 
@@ -191,10 +222,10 @@ class PathCovariance:
         self._csr: tuple[int, int, csr_matrix] | None = None
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trees_key: tuple[int, int] = (-1, -1)
-        # Graphs without some factors, per hidden set, for the current (version, nodes): a group check alternates
-        # between several hidden sets (all groups; each group's own) within one version.
-        self._masked_key: tuple[int, int] | None = None
-        self._masked: dict[tuple[int, ...], tuple[csr_matrix, dict[tuple[int, int], int], dict[int, tuple]]] = {}
+        # Graphs without some factors (a group check alternates between hidden sets: all groups, each group's
+        # own), most recent first; and which of them each hidden set maps to at the current (version, factors).
+        self._masked: list[_Masked] = []
+        self._masked_for: tuple[tuple[int, int], dict[tuple[int, ...], _Masked]] = ((-1, -1), {})
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -351,22 +382,25 @@ class PathCovariance:
 
     def _steps(self, a: int, b: int) -> list[tuple[int, int]] | None:
         """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``, as :meth:`_path` walks it."""
-        built = self._built()
-        ends = self._anchor(a, built), self._anchor(b, built)
-        if ends[0] is None or ends[1] is None:
+        ends = self._ends(a, b, self._built())
+        if ends is None:
             self._graph(max(a, b) + 1)  # a node off every chain: search the whole graph
             return self._path(a, b)
+        qa, ea, qb, eb, met = ends
+        return _joined(ea, [] if met else self._path(qa, qb), eb, self._u, self._v)
+
+    def _ends(self, a: int, b: int, built: int) -> tuple[int, list[int], int, list[int], bool] | None:
+        """Where nodes ``a`` and ``b`` meet a graph of the first ``built`` nodes: ``(qa, edges a->qa, qb, edges
+        b->qb, met)``, ``met`` when the two chains' fresh ends meet on their chain without a search; None when one
+        of them is off every chain."""
+        ends = self._anchor(a, built), self._anchor(b, built)
+        if ends[0] is None or ends[1] is None:
+            return None
         (qa, ea), (qb, eb) = ends
         if qa == qb and (ea or eb):  # one chain: the fresh ends meet on it (or at its anchor)
             common = set(ea) & set(eb)
-            ea, eb = [e for e in ea if e not in common], [e for e in eb if e not in common]
-            between: list[tuple[int, int]] | None = []
-        else:
-            between = self._path(qa, qb)
-        if between is None:
-            return None
-        # up a's chain from child to parent, then down b's from parent to child
-        return [(e, int(self._v[e])) for e in ea] + between + [(e, int(self._u[e])) for e in reversed(eb)]
+            return qa, [e for e in ea if e not in common], qb, [e for e in eb if e not in common], True
+        return qa, ea, qb, eb, False
 
     def _path(self, a: int, b: int, tree: tuple[np.ndarray, list] | None = None,
               pair: dict[tuple[int, int], int] | None = None) -> list[tuple[int, int]] | None:
@@ -390,31 +424,57 @@ class PathCovariance:
             return []
         return self._edges(a, b) or []
 
-    def _masked_tree(self, b: int, hidden: tuple[int, ...], a: int) -> tuple[tuple[np.ndarray, list], dict]:
-        """Shortest-path tree from ``b``, grown until it holds ``a``, in the graph without the factors ``hidden``
-        (cached per hidden set)."""
-        key = (self.version, len(self._keys))
-        if self._masked_key != key:
-            self._masked_key, self._masked = key, {}
-        if hidden not in self._masked:
-            m = self._n_edges
-            on = self._on[:m].copy()
-            pair: dict[tuple[int, int], int] = {}
-            hide = set(hidden)
-            for e in hidden:
-                if not on[e]:
-                    continue
-                on[e] = False
-                u, v = int(self._u[e]), int(self._v[e])
-                other = next((o for o in self._pair_edges[(min(u, v), max(u, v))]
-                              if self._active[o] and o not in hide), None)
-                if other is not None:
-                    on[other] = True
-                    pair[(u, v)] = pair[(v, u)] = other
+    def _masked_steps(self, a: int, b: int, hidden: tuple[int, ...], fresh: bool = False
+                      ) -> list[tuple[int, int]] | None:
+        """:meth:`_steps` in the graph without the factors ``hidden`` (a graph built afresh if ``fresh``)."""
+        masked = self._masked_graph(hidden, fresh)
+        ends = self._ends(a, b, masked.nodes)
+        if ends is None:  # a node off every chain, added since the graph was built
+            masked = self._masked_graph(hidden, fresh=True)
+            ends = self._ends(a, b, masked.nodes)
+        qa, ea, qb, eb, met = ends
+        between = [] if met else self._path(qa, qb, _grown(masked.graph, qb, qa, masked.trees), masked.pair)
+        while len(masked.trees) > MASKED_TREES:  # the oldest searches go first
+            del masked.trees[next(iter(masked.trees))]
+        return _joined(ea, between, eb, self._u, self._v)
+
+    def _masked_graph(self, hidden: tuple[int, ...], fresh: bool = False) -> _Masked:
+        """The graph without the factors ``hidden``. One built before is reused while the factors it keeps are
+        the same: after a group's new member joined, its group check hides it and sees the graph it saw (measured
+        on manhattan random 100 %: 88 % of group checks), and the nodes added since are reached along their
+        chains, as in :meth:`_steps`."""
+        key = (self.version, self._n_edges)
+        if self._masked_for[0] != key:
+            self._masked_for = (key, {})
+        known = self._masked_for[1]
+        if hidden in known and not fresh:
+            return known[hidden]
+        on, pair = self._mask(hidden)
+        masked = None if fresh else next((g for g in self._masked if g.keeps(on, self)), None)
+        if masked is None:
             graph = self._entries.csr(on, self._w, len(self._keys))
-            self._masked[hidden] = (graph, {**self._pair, **pair} if pair else self._pair, {})
-        graph, pair, trees = self._masked[hidden]
-        return _grown(graph, b, a, trees), pair
+            masked = _Masked(graph, {**self._pair, **pair} if pair else dict(self._pair), {}, on, len(self._keys))
+        self._masked = [masked] + [g for g in self._masked if g is not masked][:MASKED_GRAPHS - 1]
+        known[hidden] = masked
+        return masked
+
+    def _mask(self, hidden: tuple[int, ...]) -> tuple[np.ndarray, dict[tuple[int, int], int]]:
+        """The factors a search without ``hidden`` sees, and the pairs of poses whose factor it sees changed (to
+        another factor between the same poses)."""
+        on = self._on[:self._n_edges].copy()
+        pair: dict[tuple[int, int], int] = {}
+        hide = set(hidden)
+        for e in hidden:
+            if not on[e]:
+                continue
+            on[e] = False
+            u, v = int(self._u[e]), int(self._v[e])
+            other = next((o for o in self._pair_edges[(min(u, v), max(u, v))]
+                          if self._active[o] and o not in hide), None)
+            if other is not None:
+                on[other] = True
+                pair[(u, v)] = pair[(v, u)] = other
+        return on, pair
 
     def world(self, key_a: int, key_b: int) -> np.ndarray | None:
         """``W`` of the lightest path from ``a`` to ``b`` (None if none)."""
@@ -437,11 +497,8 @@ class PathCovariance:
         if a is None or b is None:
             return None
         hidden = tuple(sorted(e for e in without if self._active[e]))
-        if hidden:
-            tree, pair = self._masked_tree(b, hidden, a)
-            steps = self._path(a, b, tree, pair)
-        else:  # the graph's own lightest path, on its cached searches
-            steps = self._steps(a, b)
+        # without hidden factors, the graph's own lightest path, on its cached searches
+        steps = self._masked_steps(a, b, hidden) if hidden else self._steps(a, b)
         if steps is None:
             return None
         h = gtsam.Pose3()

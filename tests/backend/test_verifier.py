@@ -269,7 +269,7 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
         np.testing.assert_allclose(W, sum((paths._C[e] for e in path), np.zeros((6, 6))), rtol=1e-12, atol=1e-12)
         # dead reckoning along the graph's own path: the composition along the same path searched afresh
         h, W_h = paths.measured(int(a), int(b))
-        steps = paths._path(int(a), int(b), *paths._masked_tree(int(b), (), int(a)))
+        steps = paths._masked_steps(int(a), int(b), (), fresh=True)
         expected = gtsam.Pose3()
         for e, node in steps:
             expected = expected.compose(paths._z[e] if int(paths._u[e]) == node else paths._z[e].inverse())
