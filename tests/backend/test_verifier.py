@@ -297,6 +297,50 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
                                    rtol=1e-12, atol=1e-12)
 
 
+def test_a_graph_without_some_factors_is_reused_only_while_it_keeps_the_same_factors():
+    """A masked search reuses the graph it built before when only hidden factors and chain extensions came since
+    (a group's new member, the next poses), and finds there what a graph built afresh finds; a factor it would
+    see (a closure accepted elsewhere) makes it build a new one."""
+    rng = np.random.default_rng(8)
+    n = 50
+    poses = {k: _random_pose(rng) for k in range(n + 10)}
+    paths = PathCovariance()
+
+    def add(u, v):
+        A = rng.normal(size=(6, 6))
+        return paths.add(u, v, A @ A.T + 0.1 * np.eye(6), poses[v], poses[u].between(poses[v]))
+
+    for k in range(1, n):
+        add(k - 1, k)
+    closures = [add(*map(int, sorted(rng.choice(n, 2, replace=False)))) for _ in range(15)]
+    hidden = closures[:5]
+    queries = [tuple(map(int, rng.choice(n, 2, replace=False))) for _ in range(10)]
+
+    def check(hide):
+        for a, b in queries + [(n + 3, 4), (7, n + 1), (n + 5, n + 2)]:  # fresh poses too
+            got = paths.measured(a, b, hide)
+            want = paths._masked_steps(a, b, tuple(sorted(hide)), fresh=True)
+            assert [e for e, _ in paths._masked_steps(a, b, tuple(sorted(hide)))] == [e for e, _ in want]
+            expected = gtsam.Pose3()
+            for e, node in want:
+                expected = expected.compose(paths._z[e] if int(paths._u[e]) == node else paths._z[e].inverse())
+            np.testing.assert_allclose(got[0].matrix(), expected.matrix(), atol=1e-9)
+
+    paths.measured(*queries[0], hidden)
+    built = paths._masked[0]
+    hidden.append(add(3, 40))  # a new member of the hidden set
+    for k in range(n, n + 6):  # and the next poses
+        add(k - 1, k)
+    paths.measured(*queries[0], hidden)
+    assert paths._masked[0] is built  # the same factors: reused
+    check(hidden)
+    add(10, 30)  # a factor the search sees
+    before = list(paths._masked)
+    paths.measured(*queries[0], hidden)
+    assert paths._masked[0] not in before
+    check(hidden)
+
+
 def test_path_graph_is_scipys_csr_of_the_active_factors():
     """The path graph kept sorted as factors come and go is, bit for bit, scipy's COO to CSR conversion of the
     active factors in both directions (so Dijkstra settles nodes, and breaks ties, as it did on that matrix)."""
