@@ -61,8 +61,14 @@ from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
-from backend.verification.geometry import (PathCovariance, between_errors, mahalanobis2, mahalanobis2_one, pose_arrays,
-                                          relative_covariance)
+from backend.verification.geometry import (
+    PathCovariance,
+    between_errors,
+    mahalanobis2,
+    mahalanobis2_one,
+    pose_arrays,
+    relative_covariance,
+)
 from backend.verification.robust import KernelName, make_kernel
 
 

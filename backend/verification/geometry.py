@@ -18,7 +18,7 @@ current estimate (a loop correction rotates old parts of the map).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection
+from collections.abc import Collection
 
 import gtsam
 import numpy as np
