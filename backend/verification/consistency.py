@@ -82,8 +82,12 @@ class ConsistencyConfig(BaseModel):
     retract_probability: float = Field(default=0.999999, gt=0, lt=1,
                                        description="Whitened residual of an accepted closure that retracts it.")
     covariance: Literal["path", "newest", "joint"] = Field(default="path")
-    refine_weak: bool = Field(default=False, description="Re-gate a weakly gated pending candidate with iSAM2's "
-                              "exact joint marginal (3.5 ms a call on intel, 90-500 ms on sphere2500).")
+    refine_weak: bool = Field(default=False, description="Re-gate a weakly gated pending candidate once with iSAM2's "
+                              "exact joint marginal, at its first review (its poses exist then); 3.5 ms a call on "
+                              "intel, 90-500 ms on sphere2500. Measured on w10000 local-group 100 %, first 3,000 "
+                              "poses: 31 -> 13 false closures accepted (seed 2: 33 -> 7) in 40 % less CPU; off by "
+                              "default: manhattan local-group 500 % took 3x the CPU for 59 -> 58-60 false, garage "
+                              "random-group 100 % lost recall (0.970 -> 0.942).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
@@ -163,6 +167,15 @@ class _Entry:
     group: int | None = None  # provisional group: accepted on mutual support behind a weak gate
     refuted: bool = False  # retracted with its group: never re-admitted
     leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
+    refined: bool = False  # its weak gate re-taken with the exact joint marginal (refine_weak)
+
+    @property
+    def Z(self) -> np.ndarray:
+        """The measurement as a 4x4 matrix (cached: a full check stacks every accepted closure's)."""
+        Z = self.__dict__.get("_Z")
+        if Z is None:
+            Z = self.__dict__["_Z"] = self.candidate.T_from_to.matrix()
+        return Z
 
 
 class MarginalView(SessionView, Protocol):
@@ -408,7 +421,10 @@ class ConsistencyVerifier(Verifier):
             entry = self._entries[index]
             entry.reviews += 1
             c = entry.candidate
-            if entry.gated is None or self.config.covariance != "path" or (
+            # A weak gate taken at decide (new poses at their initial values) is refined once its poses exist.
+            unrefined = self.config.refine_weak and not entry.refined and entry.gated is not None and (
+                entry.gated[2] > self.config.weak_gate_ratio and entry.gated[1] <= self.gate)
+            if entry.gated is None or self.config.covariance != "path" or unrefined or (
                     entry.gated[0] != self._paths.version and entry.reviews % self.config.regate_every == 0):
                 # Re-gate only when a path between existing poses may have changed (a closure came or went).
                 _, S, d2 = self.innovation(c)
@@ -416,6 +432,7 @@ class ConsistencyVerifier(Verifier):
                 if self.config.refine_weak and ratio > self.config.weak_gate_ratio and d2 <= self.gate:
                     _, S, d2 = self.innovation(c, exact=True)
                     ratio = self._ratio(entry, S)
+                    entry.refined = True
                 conflict = self._conflict_d2(entry, d2)
                 if conflict is not None:
                     d2, ratio = conflict, max(ratio, self.config.weak_gate_ratio * 2)
@@ -773,7 +790,7 @@ class ConsistencyVerifier(Verifier):
         keys, R, t = self._stacked
         ends = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
         rows = np.searchsorted(keys, ends)
-        Z = np.array([e.candidate.T_from_to.matrix() for e in entries])
+        Z = np.array([e.Z for e in entries])
         err = between_errors(R[rows[:, 0]], t[rows[:, 0]], R[rows[:, 1]], t[rows[:, 1]], Z[:, :3, :3], Z[:, :3, 3])
         info = np.array([e.info for e in entries])
         return np.einsum("ni,nij,nj->n", err, info, err) / self.variance_factor

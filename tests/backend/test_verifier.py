@@ -167,6 +167,39 @@ def test_subtle_false_closure_rejected_by_the_path_gate():
     assert all(v == "accepted" for k, v in _status(session).items() if k.startswith("true-"))
 
 
+def test_refine_weak_regates_a_weak_gate_with_the_exact_marginal_at_its_first_review(monkeypatch):
+    """With ``refine_weak``, a candidate gated weakly at decide (its new pose at its initial value) is gated again
+    with iSAM2's exact joint marginal at the review right after, once its poses exist; and only then."""
+    decided: dict[int, int] = {}
+    calls: dict[int, list[int]] = {}  # candidate -> the reviews it was gated with the exact marginal at
+    decide, innovation = ConsistencyVerifier.decide, ConsistencyVerifier.innovation
+
+    def spy_decide(self, candidates, view):
+        decided.update({c.index: self._reviews for c in candidates})
+        return decide(self, candidates, view)
+
+    def spy_innovation(self, c, view=None, exact=False):
+        if exact:
+            calls.setdefault(c.index, []).append(self._reviews)
+        return innovation(self, c, view, exact)
+
+    monkeypatch.setattr(ConsistencyVerifier, "decide", spy_decide)
+    monkeypatch.setattr(ConsistencyVerifier, "innovation", spy_innovation)
+    batches, _ = outliers.labelled_stream(_graph(), "random", 0.0, 0)
+    for refine in (False, True):
+        decided.clear()
+        calls.clear()
+        verifier = ConsistencyVerifier(ConsistencyConfig(refine_weak=refine))
+        session = _run(batches, verifier)
+        assert all(v == "accepted" for v in _status(session).values())
+        refined = [i for i, e in verifier._entries.items() if e.refined]
+        if not refine:
+            assert not calls and not refined
+            continue
+        assert refined and sorted(calls) == sorted(refined)
+        assert all(calls[i] == [decided[i] + 1] for i in refined)  # once, at the first review
+
+
 def test_closures_judged_in_decide_ride_in_their_batch():
     """A closure to the pose its batch creates is accepted in ``decide``: one iSAM2 update per batch."""
     g = _graph()
