@@ -86,8 +86,8 @@ class ConsistencyConfig(BaseModel):
                               "exact joint marginal, at its first review (its poses exist then); 3.5 ms a call on "
                               "intel, 90-500 ms on sphere2500. Measured on w10000 local-group 100 %, first 3,000 "
                               "poses: 31 -> 13 false closures accepted (seed 2: 33 -> 7) in 40 % less CPU; off by "
-                              "default: manhattan local-group 500 % took 3x the CPU for 59 -> 58-60 false, garage "
-                              "random-group 100 % lost recall (0.970 -> 0.942).")
+                              "default: manhattan local-group 500 % took 5x the CPU (20 -> 100 s) for 59 -> 60 "
+                              "false, garage random-group 100 % 1.8x (23 -> 42 s) and lost recall (0.970 -> 0.942).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
