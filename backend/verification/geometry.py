@@ -453,7 +453,9 @@ class PathCovariance:
         masked = None if fresh else next((g for g in self._masked if g.keeps(on, self)), None)
         if masked is None:
             graph = self._entries.csr(on, self._w, len(self._keys))
-            masked = _Masked(graph, {**self._pair, **pair} if pair else dict(self._pair), {}, on, len(self._keys))
+            # Without overrides the live pair map serves: any graph whose factors match the current ones sees the
+            # same factor between each pair of poses (a copy costs ms on w10000's 100,000 pairs).
+            masked = _Masked(graph, {**self._pair, **pair} if pair else self._pair, {}, on, len(self._keys))
         self._masked = [masked] + [g for g in self._masked if g is not masked][:MASKED_GRAPHS - 1]
         known[hidden] = masked
         return masked
