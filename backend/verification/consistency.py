@@ -207,6 +207,8 @@ class ConsistencyVerifier(Verifier):
         self._pairs: dict[tuple[int, int], bool] = {}
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
+        self._status_changes = 0
+        self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _dependent_group's
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
@@ -230,7 +232,8 @@ class ConsistencyVerifier(Verifier):
         return state
 
     def restore_state(self, state: object) -> None:
-        self.__dict__.update({"_sorted_window": None, "_stacked": None, **state})  # type: ignore[arg-type]
+        self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
+                              **state, "_group_by_edge": ((), {})})
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -520,8 +523,12 @@ class ConsistencyVerifier(Verifier):
 
     def _dependent_group(self, entry: _Entry) -> int | None:
         """The provisional group on the lightest path between ``entry``'s poses, if any (its gate leaned on it)."""
-        by_edge = {self._entries[i].edge: g for g, (_, members) in self._groups.items() for i in members
-                   if self._entries[i].status is Status.ACCEPTED}
+        # by graph edge, the group of each accepted member: rebuilt when a status changes or a group grows or goes
+        key = (self._status_changes, tuple((g, len(members)) for g, (_, members) in self._groups.items()))
+        if self._group_by_edge[0] != key:
+            self._group_by_edge = (key, {self._entries[i].edge: g for g, (_, members) in self._groups.items()
+                                         for i in members if self._entries[i].status is Status.ACCEPTED})
+        by_edge = self._group_by_edge[1]
         c = entry.candidate
         return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
 
@@ -846,6 +853,7 @@ class ConsistencyVerifier(Verifier):
     def _set(self, entry: _Entry, status: Status, reason: str, kernel: RobustKernel | None = None
              ) -> Decision | None:
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
+        self._status_changes += 1
         entry.status = status
         entry.batch = self._reviews
         entry.reason, entry.kernel = reason, kernel
