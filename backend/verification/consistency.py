@@ -84,8 +84,9 @@ class ConsistencyConfig(BaseModel):
     covariance: Literal["path", "newest", "joint"] = Field(default="path")
     refine_weak: bool = Field(default=False, description="Re-gate a weakly gated pending candidate once with iSAM2's "
                               "exact joint marginal, at its first review (its poses exist then); 3.5 ms a call on "
-                              "intel, 90-500 ms on sphere2500. Measured on w10000 local-group 100 %, first 3,000 "
-                              "poses: 31 -> 13 false closures accepted (seed 2: 33 -> 7) in 40 % less CPU; off by "
+                              "intel, 90-500 ms on sphere2500. Measured on w10000 local-group 100 %: 151 -> 72 false "
+                              "closures accepted, stream 5.8x -> 3.4x the plain one (first 3,000 poses, seed 2: "
+                              "33 -> 7); off by "
                               "default: manhattan local-group 500 % took 5x the CPU (20 -> 100 s) for 59 -> 60 "
                               "false, garage random-group 100 % 1.8x (23 -> 42 s) and lost recall (0.970 -> 0.942).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
