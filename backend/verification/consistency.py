@@ -98,6 +98,11 @@ class ConsistencyConfig(BaseModel):
     min_support: int = Field(default=3, ge=1, description="A weak-gated candidate needs a mutually consistent set "
                              "of at least this many candidates (itself included).")
     max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
+    max_pool: int = Field(default=256, ge=1, description="Most recent pending candidates in a clique search; older "
+                          "ones wait outside it until they expire. Garage local 500 % had 700-1,600 pending by pose "
+                          "200 and a search of 1-6 s at every review (the stream did not end in 25 minutes); with "
+                          "256 it ends in 325 s. Measured on garage, where pools pass 256: local-group 100 % recall "
+                          "0.963 -> 0.984, random 500 % 1 -> 0 false and recall 0.715 -> 0.821.")
     regate_every: int = Field(default=5, ge=1, description="Re-gate a pending candidate at most this often "
                               "(reviews), and only if a closure came or went since its last gate.")
     default_kernel: KernelName = Field(default="cauchy")
@@ -455,7 +460,7 @@ class ConsistencyVerifier(Verifier):
                 e = self._entries[i]
                 if e.status is Status.ACCEPTED and e.batch >= self._reviews - self.config.max_pending_reviews:
                     support.append(i)
-            pool = [i for i, _, _ in weak] + support[::-1]
+            pool = [i for i, _, _ in weak][-self.config.max_pool:] + support[::-1]
             key = tuple(pool)
             if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
                 self._clique_memo = (key, set(self._max_clique(pool)))

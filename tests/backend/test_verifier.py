@@ -200,6 +200,27 @@ def test_refine_weak_regates_a_weak_gate_with_the_exact_marginal_at_its_first_re
         assert all(calls[i] == [decided[i] + 1] for i in refined)  # once, at the first review
 
 
+def test_a_clique_search_takes_at_most_max_pool_pending_candidates(monkeypatch):
+    """The pending candidates of a clique search are the ``max_pool`` most recent (the support comes on top), so a
+    flood of weakly gated candidates cannot make a review's search grow without bound."""
+    pools: list[list[int]] = []
+    search = ConsistencyVerifier._max_clique
+
+    def spy(self, indices):
+        pools.append(list(indices))
+        return search(self, indices)
+
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", spy)
+    batches, _ = outliers.labelled_stream(_graph(), "local", 3.0, 1)
+    _run(batches, ConsistencyVerifier(ConsistencyConfig(max_support=0)))  # pools of pending candidates only
+    widest = max(pools, key=len)
+    assert len(widest) >= 3
+    pools.clear()
+    _run(batches, ConsistencyVerifier(ConsistencyConfig(max_support=0, max_pool=2)))
+    assert pools and max(len(p) for p in pools) == 2
+    assert all(p == sorted(p) for p in pools)  # the most recent, in index order
+
+
 def test_closures_judged_in_decide_ride_in_their_batch():
     """A closure to the pose its batch creates is accepted in ``decide``: one iSAM2 update per batch."""
     g = _graph()
