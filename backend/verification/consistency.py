@@ -51,7 +51,7 @@ from __future__ import annotations
 import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Literal, Protocol
 
 import gtsam
@@ -86,9 +86,9 @@ class ConsistencyConfig(BaseModel):
                               "exact joint marginal, at its first review (its poses exist then); 3.5 ms a call on "
                               "intel, 90-500 ms on sphere2500. Measured on w10000 local-group 100 %: 151 -> 72 false "
                               "closures accepted, stream 5.8x -> 3.4x the plain one (first 3,000 poses, seed 2: "
-                              "33 -> 7); off by "
-                              "default: manhattan local-group 500 % took 5x the CPU (20 -> 100 s) for 59 -> 60 "
-                              "false, garage random-group 100 % 1.8x (23 -> 42 s) and lost recall (0.970 -> 0.942).")
+                              "33 -> 7); off by default: manhattan local-group 500 % took 5x the CPU (20 -> 100 s) "
+                              "for 59 -> 60 false, garage random-group 100 % 1.8x (23 -> 42 s) and lost recall "
+                              "(0.970 -> 0.942).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
@@ -175,13 +175,10 @@ class _Entry:
     leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
     refined: bool = False  # its weak gate re-taken with the exact joint marginal (refine_weak)
 
-    @property
+    @cached_property
     def Z(self) -> np.ndarray:
         """The measurement as a 4x4 matrix (cached: a full check stacks every accepted closure's)."""
-        Z = self.__dict__.get("_Z")
-        if Z is None:
-            Z = self.__dict__["_Z"] = self.candidate.T_from_to.matrix()
-        return Z
+        return self.candidate.T_from_to.matrix()
 
 
 class MarginalView(SessionView, Protocol):
