@@ -58,6 +58,24 @@ log = logging.getLogger(__name__)
 NEWEST_LAST = 3
 
 
+#: Least relative drop of the graph's error for which a solution from dead reckoning replaces the estimate (and
+#: 1e-9 absolute: an error of 0 cannot drop). Another basin is far off: where garage's estimate had stayed bent
+#: the drops were 97-99.99 %; a drop of 9 % (manhattan local-group 500 %, pose 288) is the same basin, refined,
+#: and there re-seeding changed later decisions for the worse (59 -> 64 false closures, measured).
+RESOLVE_GAIN = 0.5
+
+
+def _dead_reckoning(records: Sequence[FactorRecord], values: gtsam.Values) -> gtsam.Values:
+    """``values`` with each pose an odometry (between) factor reaches set to its predecessor composed with the
+    factor's measurement, in the records' order: each chain starts at its first pose's value."""
+    out = gtsam.Values(values)
+    for record in records:
+        if isinstance(record.spec, BetweenFactor):
+            key_u, key_v = record.gtsam_factor.keys()
+            out.update(key_v, out.atPose3(key_u).compose(record.gtsam_factor.measured()))
+    return out
+
+
 class SessionConfig(BaseModel):
     """iSAM2 and refinement settings of one session."""
 
@@ -769,6 +787,27 @@ class Session:
         changes = self.verifier.review(self)
         if changes:
             self._apply_review(changes)
+        reason = self.verifier.resolve_reason()
+        if reason is not None:
+            self._resolve(reason)
+
+    def _resolve(self, reason: str) -> RefineResult:
+        """Solve the graph again from dead reckoning, at the verifier's request (``reason``), and keep the solution
+        only if the graph's error there is below the current estimate's. Retracting closures that bent the map can
+        leave the estimate in another basin of the factors that remain, where iSAM2 and a solve from the estimate
+        stay (measured on garage local 100 % at pose 1,331: error 5.09 at the estimate and after Levenberg-Marquardt
+        from it; 0.53 from dead reckoning, as at the outlier-free solution)."""
+        job = self.begin_refine()
+        current = self.error()
+        job.initial = _dead_reckoning(job.records, job.initial)
+        job.run()
+        if job.result is not None and not job.final_error < current * (1 - RESOLVE_GAIN) - 1e-9:
+            job.result = None  # no better than the estimate: kept as it is
+        job.initial_error = current
+        result = self.finish_refine(job)
+        log.info("session %s: %s; solved again from dead reckoning: error %.4g -> %.4g (%s)", self.name, reason,
+                 current, job.final_error, "kept" if result.installed else "not kept")
+        return result
 
     def _apply_review(self, changes: list[Decision]) -> None:
         by_index = {d.candidate.index: self._records[d.candidate.index] for d in changes}  # records[i].index == i

@@ -2,7 +2,8 @@
 
 The session hands every loop-closure candidate to ``Verifier.decide`` before the batch reaches iSAM2, and calls
 ``Verifier.review`` after every update so a verifier can retract accepted closures that no longer fit or admit
-pending ones. A verifier never touches iSAM2: it returns decisions, the session applies (and journals) them.
+pending ones. A verifier never touches iSAM2: it returns decisions, the session applies (and journals) them; it may
+also ask the session to solve its estimate again (``resolve_reason``), which the session does only if it helps.
 Swapping verifiers therefore never touches the session.
 """
 
@@ -82,3 +83,9 @@ class Verifier(ABC):
         """After an update: decisions that change earlier ones (``retracted`` accepted closures, ``accepted``
         pending ones). The default verifier never changes its mind."""
         return []
+
+    def resolve_reason(self) -> str | None:
+        """After :meth:`review`: why the session should solve its estimate again from dead reckoning, or None.
+        Retracting closures that bent the map can leave the estimate in another basin of the factors that
+        remain; the session keeps the new solution only where the graph's error is lower."""
+        return None

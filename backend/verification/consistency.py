@@ -42,6 +42,14 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    A group is judged by its median, but at either judgement each member must also fit on its own (d² within the
    retraction quantile): a group grows by cliques that share a member, and the uncalibrated pairwise test can
    let true closures into a false group (or false ones into a true group), whose median they then carry.
+   A confirmed group is not beyond appeal: a later group that fails against the measurements with it but fits
+   without it re-opens it, and the two compete as provisional groups; each member of a re-opened group must then
+   pass the gate itself.
+8. A solve from dead reckoning: retracting closures that bent the map can leave the estimate in another basin of
+   the factors that remain, where iSAM2 stays. After retractions (at a full check, or at the review after a group
+   is refuted), if the estimate strains some odometry factor beyond the retraction quantile, the verifier asks the
+   session (``resolve_reason``) to solve again from dead reckoning; the session keeps that solution only if the
+   graph's error is lower there.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -131,6 +139,12 @@ class ConsistencyConfig(BaseModel):
                                     "recently accepted closures.")
     min_variance_factor: float = Field(default=1e-3, gt=0, le=1, description="Floor of σ0² (its ceiling is 1: "
                                        "the gate never becomes looser than the stated covariances).")
+    resolve_strained: bool = Field(default=True, description="After retractions, ask the session to solve its "
+                                   "estimate again from dead reckoning when it strains its own odometry (an "
+                                   "odometry factor's calibrated whitened residual² above the retraction quantile). "
+                                   "Measured on garage local 100 %: after false groups were refuted at pose 591 the "
+                                   "estimate stayed in another basin (graph error 3.6 where dead reckoning and LM "
+                                   "reach 0.10) and 529 true closures failed the gate against it.")
 
 
 def linear_quantile(ascending: Sequence[float], q: float) -> float:
@@ -225,6 +239,14 @@ class ConsistencyVerifier(Verifier):
         self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
         # groups confirmed before σ0² settled: id -> (review accepted, members, dependents), judged once more then
         self._early: dict[int, tuple[int, list[int], list[int]]] = {}
+        # every group confirmed, the same way: re-opened when a later group fits only without it (_appeal)
+        self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
+        self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
+        self._retractions = 0  # closures retracted so far
+        self._strain_at = 0  # ... when the odometry's strain was last found (not again until more are)
+        self._strain_next = False  # a group was refuted: look for strain at the next review
+        self._resolve: str | None = None  # what resolve_reason returns once
+        self._restack = False  # restack every pose at the next review (the session may have solved again)
         self.variance_factor = 1.0
 
     # ------------------------------------------------------------------------------------- interface
@@ -236,7 +258,9 @@ class ConsistencyVerifier(Verifier):
 
     def restore_state(self, state: object) -> None:
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
-                              **state, "_group_by_edge": ((), {})})
+                              "_confirmed": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
+                              "_strain_next": False, "_resolve": None, "_restack": False, **state,
+                              "_group_by_edge": ((), {})})
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -286,10 +310,16 @@ class ConsistencyVerifier(Verifier):
         self._begin(view)
         changes: list[Decision] = []
         full = self._reviews % self.config.full_check_every == 0
-        if full:
+        strain = self.config.resolve_strained and self._retractions != self._strain_at and (
+            full or self._strain_next)
+        if full or strain or self._restack:
             values = self._view.estimate()  # one solve for every pose, not one per pose
             self._stacked = pose_arrays(values)
             self._paths.refresh(*self._stacked)
+            self._restack = False
+        if strain:
+            self._strain_next = False
+            self._resolve = self._strain()
         if self._pending:
             changes += self._judge_pending()
         changes += self._fit_check(full)
@@ -303,7 +333,31 @@ class ConsistencyVerifier(Verifier):
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
         return [d for d in changes if last[d.candidate.index] is d]
 
+    def resolve_reason(self) -> str | None:
+        reason, self._resolve = self._resolve, None
+        self._restack = self._restack or reason is not None  # the paths' covariances follow a new estimate
+        return reason
+
     # ------------------------------------------------------------------------------------- estimate
+    def _strain(self) -> str | None:
+        """Why the estimate should be solved again, if it strains the odometry: some odometry factor's calibrated
+        whitened residual² is above the retraction quantile (measured: at most 4.5 on garage and 15 on
+        manhattan where nothing was wrong; 80-200 on 71-335 factors where garage's estimate had stayed bent)."""
+        key_u, key_v, Z, cov = self._paths.chain_factors()
+        keys, R, t = self._stacked
+        rows_u = np.minimum(np.searchsorted(keys, key_u), len(keys) - 1)
+        rows_v = np.minimum(np.searchsorted(keys, key_v), len(keys) - 1)
+        held = (keys[rows_u] == key_u) & (keys[rows_v] == key_v)  # both poses in the estimate
+        rows_u, rows_v, Z, cov = rows_u[held], rows_v[held], Z[held], cov[held]
+        err = between_errors(R[rows_u], t[rows_u], R[rows_v], t[rows_v], Z[:, :3, :3], Z[:, :3, 3])
+        r2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err) / self.variance_factor
+        strained = int(np.count_nonzero(r2 > self.retract_gate))
+        self._strain_at = self._retractions
+        if not strained:  # (r2 is not empty: a review follows an update, so the estimate holds poses)
+            return None
+        return (f"after {self._retractions} retractions the estimate strains {strained} odometry factors (whitened "
+                f"residual²/σ0² up to {float(r2.max()):.0f} > {self.retract_gate:.1f}, σ0²={self.variance_factor:.3g})")
+
     def _begin(self, view: SessionView) -> None:
         self._view = view  # type: ignore[assignment]
         self._poses = {}
@@ -588,7 +642,13 @@ class ConsistencyVerifier(Verifier):
                     others = self._group_d2(live, own)
                     with_others[group] = d2 if others is None else others
         refuted = {g for g, d2 in alone.items() if d2 > self.gate}
-        conflicted = [g for g in alone if g not in refuted and with_others.get(g, 0.0) > self.gate]
+        appeals = {g: self._appeal(g, prov) for g in sorted(refuted)}
+        held = {g for g, reopen in appeals.items() if reopen}  # judged again next review, with what it contradicts
+        if held:
+            refuted -= held
+            self._reopen(sorted({h for reopen in appeals.values() for h in reopen}))
+            self._groups_changed = True
+        conflicted = [g for g in alone if g not in refuted and (g in held or with_others.get(g, 0.0) > self.gate)]
         if len(conflicted) >= 1:
             best = min(alone[g] for g in alone if g not in refuted)
             refuted |= {g for g in conflicted if alone[g] - best > self.config.hypothesis_margin}
@@ -597,47 +657,96 @@ class ConsistencyVerifier(Verifier):
             since, members = self._groups.pop(group)
             why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
                    f"competing {min(alone.values()):.1f}, gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})")
+            self._reopened.discard(group)
             changes += self._refute(since, members, self._dependents.pop(group, []), why)
         if self.calibrated:  # old enough to have met its competitors: confirmed, without its strays
             for group in [g for g in alone if g not in refuted and g not in conflicted and
                           self._groups[g][0] <= self._reviews - self.config.confirm_after]:
                 since, members = self._groups.pop(group)
                 dependents = self._dependents.pop(group, [])
-                strays = self._strays(members, prov)
+                strict = group in self._reopened  # it stood against a later group: as new candidates are
+                self._reopened.discard(group)
+                strays = self._strays(members, prov, strict)
                 if strays:
                     changes += self._refute_strays(since, members, strays, dependents, "at its confirmation",
-                                                   "provisional groups")
+                                                   "provisional groups", strict)
                     dependents = []  # judged again
                 for i in members:
                     self._entries[i].group = None
                 for i in dependents:
                     self._entries[i].leans = None
+                self._confirmed[group] = (since, members, dependents)
                 if not self.settled:
                     self._early[group] = (since, members, dependents)
         return changes
 
-    def _strays(self, members: list[int], hidden: list[int]) -> dict[int, float]:
+    def _appeal(self, group: int, hidden: list[int]) -> list[int]:
+        """The confirmed groups a group refuted by the measurements without ``hidden`` contradicts: those on its
+        closures' lightest paths, when without them it fits (median d² within the gate). A group confirmed on
+        weak gates met only the evidence of its time; a later loop can show it false (measured on garage
+        random-group 100 %: a false group between poses 120-139 and 950-969, 20-29 m off, passed every check,
+        then refuted a group of 17 true closures from poses 87-109 to 1390-1411 and kept all 74 of that loop out).
+        The groups found are re-opened, to compete with it as provisional groups do."""
+        if not self._confirmed:
+            return []
+        by_edge = {self._entries[i].edge: g for g, (_, members, dependents) in self._confirmed.items()
+                   for i in members + dependents if self._entries[i].status is Status.ACCEPTED}
+        live = [self._entries[i] for i in self._groups[group][1] if self._entries[i].status is Status.ACCEPTED]
+        found = sorted({by_edge[e] for entry in _spread(live, self.config.group_sample)
+                        for e in self._paths.path_edges(entry.candidate.key_from, entry.candidate.key_to, hidden)
+                        if e in by_edge})
+        if not found:
+            return []
+        without = hidden + [e for e, g in by_edge.items() if g in found and e is not None]
+        d2 = self._group_d2(live, without)
+        return found if d2 is not None and d2 <= self.gate else []
+
+    def _reopen(self, groups: list[int]) -> None:
+        """Confirmed groups made provisional again (their closures stay accepted until judged)."""
+        for group in groups:
+            since, members, dependents = self._confirmed.pop(group)
+            self._early.pop(group, None)
+            live = [i for i in members if self._entries[i].status is Status.ACCEPTED]
+            leaning = [i for i in dependents if self._entries[i].status is Status.ACCEPTED]
+            for i in live:
+                self._entries[i].group = group
+            for i in leaning:
+                self._entries[i].leans = group
+            self._groups[group] = (since, live)
+            self._dependents[group] = leaning
+            self._reopened.add(group)
+
+    def _stray_gate(self, strict: bool) -> tuple[float, str]:
+        """The d² a group's member must fit within on its own, and its name: the retraction quantile, or the
+        gate itself (``strict``) for a group re-opened by a later one (:meth:`_appeal`)."""
+        if strict:
+            return self.gate, f"χ²(6, {self.config.gate_probability})={self.gate:.1f}"
+        return self.retract_gate, f"χ²(6, {self.config.retract_probability})={self.retract_gate:.1f}"
+
+    def _strays(self, members: list[int], hidden: list[int], strict: bool = False) -> dict[int, float]:
         """Members of a group that passes by its median but fail, each on its own, against the measurements
-        without ``hidden`` (d² over the retraction quantile): index -> d². A group grows by cliques that share a
-        member, and the pairwise test is uncalibrated, so true closures can join a false group (measured on
-        garage local-group 10 %: a group of 24 true closures, d² ≤ 0.01, and 20 false ones, d² 620-820, with
-        median 0.004) and carry it: the median judges the group, every member must fit on its own."""
+        without ``hidden`` (d² over :meth:`_stray_gate`): index -> d². A group grows by cliques that share a
+        member, and the pairwise test is uncalibrated, so true closures can join a false group (measured on garage
+        local-group 10 %: a group of 24 true closures, d² ≤ 0.01, and 20 false ones, d² 620-820, with median
+        0.004) and carry it: the median judges the group, every member must fit on its own."""
         out = {}
+        gate = self._stray_gate(strict)[0]
         for i in members:
             e = self._entries[i]
             if e.status is Status.ACCEPTED:
                 d2 = self._cycle_d2(e, hidden)
-                if d2 is not None and d2 > self.retract_gate:
+                if d2 is not None and d2 > gate:
                     out[i] = d2
         return out
 
     def _refute_strays(self, since: int, members: list[int], strays: dict[int, float], dependents: list[int],
-                       when: str, without: str) -> list[Decision]:
+                       when: str, without: str, strict: bool = False) -> list[Decision]:
         """Retract a group's strays for good; the group's dependents (their paths may run through a stray) and
         the candidates rejected while the strays stood are judged again."""
         live = sum(1 for i in members if self._entries[i].status is Status.ACCEPTED)
-        reasons = {i: (f"refuted {when}: d²/σ0²={d2:.1f} > χ²(6, {self.config.retract_probability})="
-                       f"{self.retract_gate:.1f} against the measurements without {without}, while its "
+        gate = self._stray_gate(strict)[1]
+        reasons = {i: (f"refuted {when}: d²/σ0²={d2:.1f} > {gate} against the measurements without {without}"
+                       f"{', re-opened by a later group it contradicts' if strict else ''}, while its "
                        f"group of {live} fits them (σ0²={self.variance_factor:.3g})") for i, d2 in strays.items()}
         return self._refute(since, sorted(strays), dependents, reasons)
 
@@ -647,6 +756,7 @@ class ConsistencyVerifier(Verifier):
         rejected while it stood, is judged again."""
         changes: list[Decision] = []
         live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+        self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them
         for e in live:
             e.refuted = True
             # accepted in this very review: it never reached the graph, so it is simply rejected
@@ -678,6 +788,7 @@ class ConsistencyVerifier(Verifier):
             d2 = self._group_d2([self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED],
                                 hidden)
             if d2 is not None and d2 > self.gate:
+                self._confirmed = {g: v for g, v in self._confirmed.items() if v[1] is not members}
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
                        f"median d²/σ0²={d2:.1f} > {self.gate:.1f} against the measurements without the groups "
                        "confirmed before")
@@ -857,6 +968,8 @@ class ConsistencyVerifier(Verifier):
              ) -> Decision | None:
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
         self._status_changes += 1
+        if status is Status.RETRACTED:
+            self._retractions += 1
         entry.status = status
         entry.batch = self._reviews
         entry.reason, entry.kernel = reason, kernel

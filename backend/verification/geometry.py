@@ -214,6 +214,7 @@ class PathCovariance:
         self._H: list[gtsam.Pose3] = []  # dead reckoning along its chain from the chain's first node
         self._cov = np.zeros((1024, 6, 6))  # factor covariance, its own frame
         self._z: list[gtsam.Pose3] = []  # factor measurement, T_u⁻¹ T_v
+        self._Z = np.zeros((1024, 4, 4))  # the same, as matrices (stacked: the odometry's strain)
         self._active: list[bool] = []
         self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
         self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
@@ -258,6 +259,7 @@ class PathCovariance:
             self._on = np.concatenate([self._on, np.zeros(grow, dtype=bool)])
             self._C = np.concatenate([self._C, np.zeros((grow, 6, 6))])
             self._cov = np.concatenate([self._cov, np.zeros((grow, 6, 6))])
+            self._Z = np.concatenate([self._Z, np.zeros((grow, 4, 4))])
         self._n_edges += 1
         self._u[edge], self._v[edge] = u, v
         self._w[edge] = float(np.trace(cov)) + 1e-12
@@ -268,6 +270,7 @@ class PathCovariance:
             self._H[v] = self._H[u].compose(z)
         self._cov[edge] = cov
         self._z.append(z)
+        self._Z[edge] = z.matrix()
         self._active.append(True)
         self._pair_edges.setdefault((min(u, v), max(u, v)), []).append(edge)
         self._entries.add(u, v, edge)
@@ -309,6 +312,14 @@ class PathCovariance:
         if W is None:
             return None
         return self._H[self._node[key_a]].between(self._H[self._node[key_b]]), W
+
+    def chain_factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The factors that extend a chain (a stream's odometry): ``(key_u, key_v, Z_u_v, covariance)``, stacked,
+        with ``Z_u_v`` the measured ``T_u⁻¹T_v`` as 4x4 matrices."""
+        parent = np.array(self._parent_edge, dtype=np.int64)
+        edges = parent[parent >= 0]
+        keys = np.array(self._keys, dtype=np.uint64)
+        return keys[self._u[edges]], keys[self._v[edges]], self._Z[edges], self._cov[edges]
 
     def set_active(self, edge: int, active: bool) -> None:
         if self._active[edge] == active:
@@ -417,12 +428,20 @@ class PathCovariance:
             node = parent
         return steps
 
-    def path_edges(self, key_a: int, key_b: int) -> list[int]:
-        """The factors of the lightest path from ``a`` to ``b`` (empty if none)."""
+    def path_edges(self, key_a: int, key_b: int, without: Collection[int] = ()) -> list[int]:
+        """The factors of the lightest path from ``a`` to ``b`` that avoids the factors ``without`` (empty if
+        none)."""
+        steps = self._avoiding(key_a, key_b, without)
+        return [e for e, _ in steps] if steps else []
+
+    def _avoiding(self, key_a: int, key_b: int, without: Collection[int]) -> list[tuple[int, int]] | None:
+        """:meth:`_steps` from ``a`` to ``b`` avoiding the factors ``without`` (None if no path)."""
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
-            return []
-        return self._edges(a, b) or []
+            return None
+        hidden = tuple(sorted(e for e in without if self._active[e]))
+        # without hidden factors, the graph's own lightest path, on its cached searches
+        return self._masked_steps(a, b, hidden) if hidden else self._steps(a, b)
 
     def _masked_steps(self, a: int, b: int, hidden: tuple[int, ...], fresh: bool = False
                       ) -> list[tuple[int, int]] | None:
@@ -495,12 +514,7 @@ class PathCovariance:
         """``(h, W)`` along the lightest path from ``a`` to ``b`` that avoids the factors ``without``: ``h`` the
         composition of the path's measurements (dead reckoning of ``T_a⁻¹T_b``, independent of the estimate, so
         a closure is tested against the evidence that does not include it), ``W`` as in :meth:`world`."""
-        a, b = self._node.get(key_a), self._node.get(key_b)
-        if a is None or b is None:
-            return None
-        hidden = tuple(sorted(e for e in without if self._active[e]))
-        # without hidden factors, the graph's own lightest path, on its cached searches
-        steps = self._masked_steps(a, b, hidden) if hidden else self._steps(a, b)
+        steps = self._avoiding(key_a, key_b, without)
         if steps is None:
             return None
         h = gtsam.Pose3()

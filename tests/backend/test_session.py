@@ -711,3 +711,70 @@ def test_a_pending_closure_accepted_at_review_enters_the_graph():
     s.apply([loop("a/3", "a/0", LOOP_T, source="later", id="w")])
     assert s.num_factors == 5
     assert [d.status for d in s.decisions] == ["pending", "accepted"]
+
+
+class _Bending(Verifier):
+    """Accepts every closure; at the next review retracts those with source 'bends' and asks for a new solve."""
+
+    name = "bending"
+
+    def __init__(self) -> None:
+        self.bent: list[Candidate] = []
+        self.reason: str | None = None
+
+    def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
+        self.bent += [c for c in candidates if c.spec.source == "bends"]
+        return [Decision(c, Status.ACCEPTED, "scripted acceptance") for c in candidates]
+
+    def review(self, view: SessionView) -> list[Decision]:
+        if not self.bent:
+            return []
+        out = [Decision(c, Status.RETRACTED, "scripted retraction") for c in self.bent]
+        self.bent, self.reason = [], "scripted: the estimate strains its odometry"
+        return out
+
+    def resolve_reason(self) -> str | None:
+        reason, self.reason = self.reason, None
+        return reason
+
+
+def test_a_verifier_asking_for_a_new_solve_gets_one_after_its_review(monkeypatch):
+    s, truth = odometry_session(8)
+    s.verifier = _Bending()
+    asked = []
+    monkeypatch.setattr(s, "_resolve", lambda reason: asked.append((reason, s.records[-1].status)))
+    s.apply([loop("a/8", "a/0", truth[8].between(truth[0]), source="bends", id="x")])
+    assert asked == [("scripted: the estimate strains its odometry", "retracted")]  # after the retraction
+
+
+def test_a_solve_from_dead_reckoning_is_kept_only_where_it_lowers_the_error():
+    reference, _ = odometry_session(8)
+    # iSAM2 never relinearises here: seeded at bent values it stays there (as a basin a retraction left)
+    s, _ = odometry_session(8, config=SessionConfig(relinearize_threshold=100.0))
+    bent = gtsam.Values(s.estimate())
+    for k in list(bent.keys())[1:]:
+        bent.update(k, bent.atPose3(k).compose(gtsam.Pose3(gtsam.Rot3.Rz(0.7), np.array([0.5, -1.0, 0.2]))))
+    s._reseed(s._active_records(), bent)
+    assert s.error() > 1.0
+    before = s.checkpoint_id
+    result = s._resolve("test")
+    assert result.installed and s.checkpoint_id == before + 1
+    assert s.error() < 1e-9
+    assert_same_estimate(s, reference, 1e-6)
+    again = s._resolve("asked again")  # the estimate is the solution already: nothing changes
+    assert not again.installed and s.checkpoint_id == before + 1
+
+
+def test_dead_reckoning_composes_each_chain_from_its_first_pose():
+    from backend.session import _dead_reckoning
+
+    s, truth = odometry_session(6)
+    bent = gtsam.Values(s.estimate())
+    for k in bent.keys():
+        bent.update(k, bent.atPose3(k).compose(gtsam.Pose3(gtsam.Rot3.Rx(0.5), np.array([1.0, 2.0, 3.0]))))
+    out = _dead_reckoning(s._active_records(), bent)
+    first = s.codec.pose(PoseKey.parse("a/0"))
+    assert out.atPose3(first).equals(bent.atPose3(first), 1e-12)  # the chain's start keeps its value
+    for i in range(1, 7):
+        expected = bent.atPose3(first).compose(truth[0].between(truth[i]))
+        assert out.atPose3(s.codec.pose(PoseKey.parse(f"a/{i}"))).equals(expected, 1e-9)

@@ -609,7 +609,9 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
 
     graph = catalogue.load_graph("sphere2500")
     batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
-    session = _run(batches[:700], ConsistencyVerifier(ConsistencyConfig(calibrate_without_groups=False)))
+    # Without the new solves a strained estimate asks for: they change which groups stand early on this stream.
+    config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False)
+    session = _run(batches[:700], ConsistencyVerifier(config))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
     assert session.verifier.settled and not session.verifier._early
@@ -653,3 +655,37 @@ def test_false_closures_carried_by_a_true_group_are_refuted_on_their_own(shared_
     assert strays and all(outliers.is_false(d.id) and d.status == "retracted" for d in strays)
     trues = [v for k, v in status.items() if outliers.is_true(k)]
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
+
+
+def test_a_confirmed_group_is_reopened_and_refuted_when_a_later_group_fits_only_without_it(shared_datasets):
+    """garage (shared parking-garage.g2o), random-group 100 %, first 1,420 poses: a false group between poses
+    120-139 and 950-969 (20-29 m off) passes every check of its time and is confirmed; at pose 1,407 a group of
+    true closures from poses 87-109 to 1390-1411 fails against the measurements with it, fits without it, and
+    re-opens it. Re-opened, each member must pass the gate on its own, and the 20 false ones are refuted.
+    Without the appeal the 20 stay, and all 74 true closures of that loop are refused (measured)."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("garage")
+    batches, _ = outliers.labelled_stream(graph, "random-group", 1.0, 1)
+    session = _run(batches[:1420])
+    status = _status(session)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    reopened = {d.id for d in session.decisions if "re-opened by a later group" in d.reason}
+    assert reopened and all(i.startswith("false-g40-") and status[i] == "retracted" for i in reopened)
+
+
+def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared_datasets):
+    """garage (shared parking-garage.g2o), local 100 %, first 640 poses: false groups refuted at pose 591
+    leave the estimate bent where iSAM2 and a solve from it stay (without the new solve, graph error 3.56 at pose
+    640 against 0.042 for a solve from dead reckoning; odometry factors strained to 80 calibrated residual²; 529
+    true closures later fail the gate against the bent estimate). The strain makes the verifier ask for a solve
+    from dead reckoning, which the session keeps: its estimate is then where that solve ends (measured)."""
+    from backend import catalogue
+    from backend.session import _dead_reckoning
+
+    graph = catalogue.load_graph("garage")
+    batches, _ = outliers.labelled_stream(graph, "local", 1.0, 1)
+    session = _run(batches[:640])
+    start = _dead_reckoning(session._active_records(), session.estimate())
+    solved = gtsam.LevenbergMarquardtOptimizer(session.graph(), start).optimize()
+    assert session.error() <= 1.01 * session.graph().error(solved)
