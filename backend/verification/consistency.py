@@ -48,8 +48,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 8. A solve from dead reckoning: retracting closures that bent the map can leave the estimate in another basin of
    the factors that remain, where iSAM2 stays. After retractions (at a full check, or at the review after a group
    is refuted), if the estimate strains some odometry factor beyond the retraction quantile, the verifier asks the
-   session (``resolve_reason``) to solve again from dead reckoning; the session keeps that solution only if the
-   graph's error is lower there.
+   session (``resolve_reason``) to solve again from dead reckoning, at most once every ``resolve_every`` reviews;
+   the session keeps that solution only if the graph's error at least halves there.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -145,6 +145,9 @@ class ConsistencyConfig(BaseModel):
                                    "Measured on garage local 100 %: after false groups were refuted at pose 591 the "
                                    "estimate stayed in another basin (graph error 3.6 where dead reckoning and LM "
                                    "reach 0.10) and 529 true closures failed the gate against it.")
+    resolve_every: int = Field(default=50, ge=1, description="Reviews between two such requests at least (a solve "
+                               "is a batch solve of the whole graph). Measured on garage local 500 %: without "
+                               "it, 30 solves in the first 300 poses, and the stream did not end in 25 minutes.")
 
 
 def linear_quantile(ascending: Sequence[float], q: float) -> float:
@@ -247,6 +250,7 @@ class ConsistencyVerifier(Verifier):
         self._strain_next = False  # a group was refuted: look for strain at the next review
         self._resolve: str | None = None  # what resolve_reason returns once
         self._restack = False  # restack every pose at the next review (the session may have solved again)
+        self._asked_at: int | None = None  # review of the last request
         self.variance_factor = 1.0
 
     # ------------------------------------------------------------------------------------- interface
@@ -259,7 +263,8 @@ class ConsistencyVerifier(Verifier):
     def restore_state(self, state: object) -> None:
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
-                              "_strain_next": False, "_resolve": None, "_restack": False, **state,
+                              "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
+                              **state,
                               "_group_by_edge": ((), {})})
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
@@ -311,7 +316,8 @@ class ConsistencyVerifier(Verifier):
         changes: list[Decision] = []
         full = self._reviews % self.config.full_check_every == 0
         strain = self.config.resolve_strained and self._retractions != self._strain_at and (
-            full or self._strain_next)
+            full or self._strain_next) and (
+            self._asked_at is None or self._reviews - self._asked_at >= self.config.resolve_every)
         if full or strain or self._restack:
             values = self._view.estimate()  # one solve for every pose, not one per pose
             self._stacked = pose_arrays(values)
@@ -320,6 +326,8 @@ class ConsistencyVerifier(Verifier):
         if strain:
             self._strain_next = False
             self._resolve = self._strain()
+            if self._resolve is not None:
+                self._asked_at = self._reviews
         if self._pending:
             changes += self._judge_pending()
         changes += self._fit_check(full)

@@ -675,9 +675,9 @@ def test_a_confirmed_group_is_reopened_and_refuted_when_a_later_group_fits_only_
 
 
 def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared_datasets):
-    """garage (shared parking-garage.g2o), local 100 %, first 640 poses: false groups refuted at pose 591
-    leave the estimate bent where iSAM2 and a solve from it stay (without the new solve, graph error 3.56 at pose
-    640 against 0.042 for a solve from dead reckoning; odometry factors strained to 80 calibrated residual²; 529
+    """garage (shared parking-garage.g2o), local 100 %, first 700 poses: false groups refuted at pose 591
+    leave the estimate bent where iSAM2 and a solve from it stay (without the new solve, graph error 3.63 at pose
+    700 against 0.105 for a solve from dead reckoning; odometry factors strained to 80 calibrated residual²; 529
     true closures later fail the gate against the bent estimate). The strain makes the verifier ask for a solve
     from dead reckoning, which the session keeps: its estimate is then where that solve ends (measured)."""
     from backend import catalogue
@@ -685,7 +685,7 @@ def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared
 
     graph = catalogue.load_graph("garage")
     batches, _ = outliers.labelled_stream(graph, "local", 1.0, 1)
-    session = _run(batches[:640])
+    session = _run(batches[:700])
     start = _dead_reckoning(session._active_records(), session.estimate())
     solved = gtsam.LevenbergMarquardtOptimizer(session.graph(), start).optimize()
     assert session.error() <= 1.01 * session.graph().error(solved)
