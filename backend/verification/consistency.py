@@ -352,13 +352,11 @@ class ConsistencyVerifier(Verifier):
         whitened residual² is above the retraction quantile (measured: at most 4.5 on garage and 15 on
         manhattan where nothing was wrong; 80-200 on 71-335 factors where garage's estimate had stayed bent)."""
         key_u, key_v, Z, cov = self._paths.chain_factors()
-        keys, R, t = self._stacked
+        keys = self._stacked[0]
         rows_u = np.minimum(np.searchsorted(keys, key_u), len(keys) - 1)
         rows_v = np.minimum(np.searchsorted(keys, key_v), len(keys) - 1)
         held = (keys[rows_u] == key_u) & (keys[rows_v] == key_v)  # both poses in the estimate
-        rows_u, rows_v, Z, cov = rows_u[held], rows_v[held], Z[held], cov[held]
-        err = between_errors(R[rows_u], t[rows_u], R[rows_v], t[rows_v], Z[:, :3, :3], Z[:, :3, 3])
-        r2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err) / self.variance_factor
+        r2 = self._whitened2(rows_u[held], rows_v[held], Z[held], np.linalg.inv(cov[held]))
         strained = int(np.count_nonzero(r2 > self.retract_gate))
         self._strain_at = self._retractions
         if not strained:  # (r2 is not empty: a review follows an update, so the estimate holds poses)
@@ -792,11 +790,11 @@ class ConsistencyVerifier(Verifier):
             self._entries[i].edge for (_, members, dependents) in early.values() for i in members + dependents
             if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
         changes: list[Decision] = []
-        for since, members, dependents in early.values():
+        for group, (since, members, dependents) in early.items():
             d2 = self._group_d2([self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED],
                                 hidden)
             if d2 is not None and d2 > self.gate:
-                self._confirmed = {g: v for g, v in self._confirmed.items() if v[1] is not members}
+                self._confirmed.pop(group, None)
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
                        f"median d²/σ0²={d2:.1f} > {self.gate:.1f} against the measurements without the groups "
                        "confirmed before")
@@ -916,12 +914,16 @@ class ConsistencyVerifier(Verifier):
         """:meth:`_residual2` of many entries at once, at a full review (every pose stacked)."""
         if not entries:
             return np.zeros(0)
-        keys, R, t = self._stacked
         ends = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
-        rows = np.searchsorted(keys, ends)
-        Z = np.array([e.Z for e in entries])
-        err = between_errors(R[rows[:, 0]], t[rows[:, 0]], R[rows[:, 1]], t[rows[:, 1]], Z[:, :3, :3], Z[:, :3, 3])
-        info = np.array([e.info for e in entries])
+        rows = np.searchsorted(self._stacked[0], ends)
+        return self._whitened2(rows[:, 0], rows[:, 1], np.array([e.Z for e in entries]),
+                               np.array([e.info for e in entries]))
+
+    def _whitened2(self, rows_a: np.ndarray, rows_b: np.ndarray, Z: np.ndarray, info: np.ndarray) -> np.ndarray:
+        """Calibrated whitened residual² of between factors ``Z ≈ T_a⁻¹T_b`` (4x4, information ``info``) at the
+        stacked estimate, ``a`` and ``b`` given by their rows in it."""
+        _, R, t = self._stacked
+        err = between_errors(R[rows_a], t[rows_a], R[rows_b], t[rows_b], Z[:, :3, :3], Z[:, :3, 3])
         return np.einsum("ni,nij,nj->n", err, info, err) / self.variance_factor
 
     def _fit_check(self, full: bool) -> list[Decision]:
