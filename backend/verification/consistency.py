@@ -147,7 +147,8 @@ class ConsistencyConfig(BaseModel):
                                    "reach 0.10) and 529 true closures failed the gate against it.")
     resolve_every: int = Field(default=50, ge=1, description="Reviews between two such requests at least (a solve "
                                "is a batch solve of the whole graph). Measured on garage local 500 %: without "
-                               "it, 30 solves in the first 300 poses, and the stream did not end in 25 minutes.")
+                               "it, 30 or more solves in the first 300 poses, and the stream did not end in 25 "
+                               "minutes.")
 
 
 def linear_quantile(ascending: Sequence[float], q: float) -> float:
