@@ -793,10 +793,11 @@ class Session:
 
     def _resolve(self, reason: str) -> RefineResult:
         """Solve the graph again from dead reckoning, at the verifier's request (``reason``), and keep the solution
-        only if the graph's error there is below the current estimate's. Retracting closures that bent the map can
-        leave the estimate in another basin of the factors that remain, where iSAM2 and a solve from the estimate
-        stay (measured on garage local 100 % at pose 1,331: error 5.09 at the estimate and after Levenberg-Marquardt
-        from it; 0.53 from dead reckoning, as at the outlier-free solution)."""
+        only if the graph's error there is at most ``1 - RESOLVE_GAIN`` of the current estimate's. Retracting
+        closures that bent the map can leave the estimate in another basin of the factors that remain, where iSAM2
+        and a solve from the estimate stay (measured on garage local 100 % at pose 1,331: error 5.09 at the
+        estimate and after Levenberg-Marquardt from it; 0.53 from dead reckoning, as at the outlier-free
+        solution)."""
         job = self.begin_refine()
         current = self.error()
         job.initial = _dead_reckoning(job.records, job.initial)

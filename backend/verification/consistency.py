@@ -601,7 +601,10 @@ class ConsistencyVerifier(Verifier):
         return [e for g in self._groups for e in self._group_edges(g)]
 
     def _group_edges(self, group: int) -> list[int]:
-        indices = self._groups[group][1] + self._dependents.get(group, [])
+        return self._live_edges(self._groups[group][1] + self._dependents.get(group, []))
+
+    def _live_edges(self, indices: list[int]) -> list[int]:
+        """The graph edges of the accepted closures among ``indices``."""
         return [self._entries[i].edge for i in indices
                 if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
 
@@ -696,15 +699,15 @@ class ConsistencyVerifier(Verifier):
         The groups found are re-opened, to compete with it as provisional groups do."""
         if not self._confirmed:
             return []
-        by_edge = {self._entries[i].edge: g for g, (_, members, dependents) in self._confirmed.items()
-                   for i in members + dependents if self._entries[i].status is Status.ACCEPTED}
+        by_edge = {e: g for g, (_, members, dependents) in self._confirmed.items()
+                   for e in self._live_edges(members + dependents)}
         live = [self._entries[i] for i in self._groups[group][1] if self._entries[i].status is Status.ACCEPTED]
         found = sorted({by_edge[e] for entry in _spread(live, self.config.group_sample)
                         for e in self._paths.path_edges(entry.candidate.key_from, entry.candidate.key_to, hidden)
                         if e in by_edge})
         if not found:
             return []
-        without = hidden + [e for e, g in by_edge.items() if g in found and e is not None]
+        without = hidden + [e for e, g in by_edge.items() if g in found]
         d2 = self._group_d2(live, without)
         return found if d2 is not None and d2 <= self.gate else []
 
@@ -788,8 +791,7 @@ class ConsistencyVerifier(Verifier):
         sphere2500 where it settles at 0.14) fails there. Of these groups only those that fail are refuted."""
         early, self._early = self._early, {}
         hidden = self._provisional_edges() + [
-            self._entries[i].edge for (_, members, dependents) in early.values() for i in members + dependents
-            if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
+            e for (_, members, dependents) in early.values() for e in self._live_edges(members + dependents)]
         changes: list[Decision] = []
         for group, (since, members, dependents) in early.items():
             d2 = self._group_d2([self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED],
