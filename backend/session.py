@@ -199,6 +199,7 @@ class Session:
         self._arrays: tuple[int, dict] | None = None
         self._estimate: gtsam.Values | None = None
         self._error_cache: tuple[gtsam.Values, float] | None = None  # (the estimate it was computed on, error)
+        self.resolves: list[RefineResult] = []  # solves from dead reckoning the verifier asked for (this process)
         self.version = 0  # bumps on every change of the estimate
 
     # ------------------------------------------------------------------------------------ properties
@@ -806,6 +807,7 @@ class Session:
             job.result = None  # no better than the estimate: kept as it is
         job.initial_error = current
         result = self.finish_refine(job)
+        self.resolves.append(result)
         log.info("session %s: %s; solved again from dead reckoning: error %.4g -> %.4g (%s)", self.name, reason,
                  current, job.final_error, "kept" if result.installed else "not kept")
         return result

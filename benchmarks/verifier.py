@@ -102,12 +102,13 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "time_ratio": round(stream_s / plain_s, 3),
         "variance_factor": session.verifier.variance_factor,
         "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
+        "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),
     }
 
 
 COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "accepted_true", "accepted_false",
            "precision", "recall", "ate_m", "ate_outlier_free_m", "stream_s", "stream_s_no_verifier", "time_ratio",
-           "retractions"]
+           "retractions", "resolves"]
 
 
 def table(rows: list[dict]) -> str:

@@ -16,7 +16,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 3. A candidate passing a *strong* gate (prediction variance at most ``weak_gate_ratio`` times the
    measurement's in every direction) is accepted, after a pairwise-consistency check against the other strong
    candidates of its batch (competing hypotheses of one edge cannot both be right: the largest mutually
-   consistent set wins, the rest wait). A candidate passing a *weak* gate (its poses are linked only by a long,
+   consistent set wins, the rest wait, and while a closure that won over one stands, its strong gate alone does
+   not accept it). A candidate passing a *weak* gate (its poses are linked only by a long,
    uncertain path) waits for support: it is accepted when a mutually consistent set (PCM maximum clique) of at
    least ``min_support`` candidates holds it, and rejected after ``max_pending_reviews``; pending candidates are
    re-gated every ``regate_every`` reviews if a closure came or went (accepted closures tighten the paths).
@@ -192,6 +193,7 @@ class _Entry:
     refuted: bool = False  # retracted with its group: never re-admitted
     leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
     refined: bool = False  # its weak gate re-taken with the exact joint marginal (refine_weak)
+    rivals: tuple[int, ...] = ()  # the closures of its batch that won over it (pairwise inconsistent)
 
     @cached_property
     def Z(self) -> np.ndarray:
@@ -303,6 +305,8 @@ class ConsistencyVerifier(Verifier):
                     self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
                                                if len(strong) > 1 else ""))
                 else:
+                    entry.rivals = tuple(j for j in sorted(clique) if not self._pairs.get((index, j),
+                                                                                         self._pairs.get((j, index))))
                     self._pending.append(index)
                     self._set(entry, Status.PENDING, f"{_who(entry.candidate)}: {why} but inconsistent with a "
                               f"larger consistent set of {len(clique)} in its batch")
@@ -529,6 +533,10 @@ class ConsistencyVerifier(Verifier):
                 power = (f"prediction/measurement variance {ratio:.1f}" if strong else
                          f"a weak gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g})")
                 why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
+                beaten = strong and self._beaten(entry)
+                if beaten:
+                    strong, power = False, f"{power}, inconsistent with {beaten} closure(s) that won over it"
+                    why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
                 if strong or (index in clique and len(clique) >= self.config.min_support):
                     if not strong:
                         entry.group = self._group_of(clique)
@@ -546,6 +554,12 @@ class ConsistencyVerifier(Verifier):
                                              f"{self.config.min_support} (largest now {len(clique)})"))
         self._pending = still
         return [c for c in changes if c is not None]
+
+    def _beaten(self, entry: _Entry) -> int:
+        """How many of the closures that won over ``entry`` in its batch are still accepted: a strong gate does not
+        overrule the pairwise test it lost (measured on manhattan local 100 %: a false closure 2954->2964, 0.58 m
+        off, lost to a true one of its batch and was accepted on its strong gate at the next review)."""
+        return sum(1 for j in entry.rivals if self._entries[j].status is Status.ACCEPTED)
 
     def _accept(self, entry: _Entry, why: str) -> Decision | None:
         if entry.group is None and self._groups:

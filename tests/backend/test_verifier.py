@@ -167,6 +167,22 @@ def test_subtle_false_closure_rejected_by_the_path_gate():
     assert all(v == "accepted" for k, v in _status(session).items() if k.startswith("true-"))
 
 
+def test_a_strong_candidate_that_lost_its_batch_is_not_accepted_over_the_closures_that_won():
+    """A false closure 0.4 m off passes a strong gate (d² 16.4) but is pairwise inconsistent with two true ones of
+    its batch, which win. Measured: without the rule it is accepted at the batch's own review, on its strong gate
+    alone, and stays accepted."""
+    g = _graph()
+    truth = _truth(60)
+    z = truth[10].between(truth[50]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.4, 0])))
+    extra = {50: [_closure(11, 50, truth[11].between(truth[50]), "true-x"), _closure(10, 50, z, "false-x")]}
+    session = _run(_with_extra(g, extra))
+    history = [(d.status, d.reason) for d in session.decisions if d.id == "false-x"]
+    assert history[0][0] == "pending" and "inconsistent with a larger consistent set of 2" in history[0][1]
+    assert "accepted" not in [status for status, _ in history]
+    assert _status(session)["false-x"] == "rejected"
+    assert all(v == "accepted" for k, v in _status(session).items() if k.startswith("true-"))
+
+
 def test_refine_weak_regates_a_weak_gate_with_the_exact_marginal_at_its_first_review(monkeypatch):
     """With ``refine_weak``, a candidate gated weakly at decide (its new pose at its initial value) is gated again
     with iSAM2's exact joint marginal at the review right after, once its poses exist; and only then."""
