@@ -243,6 +243,7 @@ class ConsistencyVerifier(Verifier):
         self._groups_changed = False
         self._next_group = 0
         self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
+        self._indirect: dict[int, list[int]] = {}  # group -> closures whose gate leaned on its dependents
         # groups confirmed before σ0² settled: id -> (review accepted, members, dependents), judged once more then
         self._early: dict[int, tuple[int, list[int], list[int]]] = {}
         # every group confirmed, the same way: re-opened when a later group fits only without it (_appeal)
@@ -265,7 +266,7 @@ class ConsistencyVerifier(Verifier):
 
     def restore_state(self, state: object) -> None:
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
-                              "_confirmed": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
+                              "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
                               **state,
                               "_group_by_edge": ((), {})})
@@ -566,6 +567,10 @@ class ConsistencyVerifier(Verifier):
             entry.leans = self._dependent_group(entry)  # strong only thanks to a provisional group: falls with it
             if entry.leans is not None:
                 self._dependents.setdefault(entry.leans, []).append(entry.candidate.index)
+            else:
+                group = self._indirect_group(entry)
+                if group is not None:
+                    self._indirect.setdefault(group, []).append(entry.candidate.index)
         kernel = self._kernel(entry)
         c = entry.candidate
         decision = self._set(entry, Status.ACCEPTED,
@@ -607,6 +612,18 @@ class ConsistencyVerifier(Verifier):
             self._group_by_edge = (key, {self._entries[i].edge: g for g, (_, members) in self._groups.items()
                                          for i in members if self._entries[i].status is Status.ACCEPTED})
         by_edge = self._group_by_edge[1]
+        c = entry.candidate
+        return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
+
+    def _indirect_group(self, entry: _Entry) -> int | None:
+        """The provisional group whose dependents (or closures that leaned on those) lie on the lightest path
+        between ``entry``'s poses, if any: its gate leaned on the group through them. Measured on sphere2500
+        local-group 500 %: such false closures stayed in the measurements a false group's members were judged
+        against once σ0² settled; 16 false closures fitted there and stood to the end of the stream."""
+        by_edge = {e: g for g in self._groups
+                   for e in self._live_edges(self._dependents.get(g, []) + self._indirect.get(g, []))}
+        if not by_edge:
+            return None
         c = entry.candidate
         return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
 
@@ -682,6 +699,7 @@ class ConsistencyVerifier(Verifier):
             why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
                    f"competing {min(alone.values()):.1f}, gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})")
             self._reopened.discard(group)
+            self._indirect.pop(group, None)
             changes += self._refute(since, members, self._dependents.pop(group, []), why)
         if self.calibrated:  # old enough to have met its competitors: confirmed, without its strays
             for group in [g for g in alone if g not in refuted and g not in conflicted and
@@ -699,6 +717,9 @@ class ConsistencyVerifier(Verifier):
                     self._entries[i].group = None
                 for i in dependents:
                     self._entries[i].leans = None
+                # what leaned on it only through its dependents is hidden with it when it is judged again
+                dependents = dependents + [i for i in self._indirect.pop(group, [])
+                                           if self._entries[i].status is Status.ACCEPTED]
                 self._confirmed[group] = (since, members, dependents)
                 if not self.settled:
                     self._early[group] = (since, members, dependents)

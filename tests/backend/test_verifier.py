@@ -637,6 +637,26 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
 
 
+def test_closures_that_lean_on_a_group_through_its_dependents_are_hidden_when_it_is_judged_again():
+    """sphere2500 (GTSAM's file), local-group 500 %, its first 250 poses: a false group between poses 5-23 and
+    28-50 joined a true group before σ0² settled; false closures of the same claim were accepted on strong gates
+    that leaned on the group, some only through each other. Kept in the measurements the group's members were
+    judged against once σ0² settled, they made all 19 false members fit, and all stood (measured, with 174 of
+    the 200 true closures accepted; 16 false closures at the end of the stream). Hidden, the group fails there
+    and is retracted with its true members, which are judged again."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("sphere2500")
+    batches, _ = outliers.labelled_stream(graph, "local-group", 5.0, 1)
+    session = _run(batches[:250])
+    late = [d for d in session.decisions if "once σ0² settled" in d.reason]
+    assert any(outliers.is_false(d.id) and d.status == "retracted" for d in late)
+    status = _status(session)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    trues = [v for k, v in status.items() if outliers.is_true(k)]
+    assert sum(v == "accepted" for v in trues) >= 0.9 * len(trues)
+
+
 def test_the_variance_factor_is_measured_without_the_provisional_groups(shared_datasets):
     """garage (shared parking-garage.g2o), local-group 50 %, first 700 poses: false groups are accepted
     from pose 71 on, before any true closure, and bend the map. Measured on that estimate, the true closures that
