@@ -231,7 +231,7 @@ class ConsistencyVerifier(Verifier):
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._status_changes = 0
-        self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _dependent_group's
+        self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _leaning's
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
@@ -564,13 +564,11 @@ class ConsistencyVerifier(Verifier):
 
     def _accept(self, entry: _Entry, why: str) -> Decision | None:
         if entry.group is None and self._groups:
-            entry.leans = self._dependent_group(entry)  # strong only thanks to a provisional group: falls with it
+            entry.leans, indirect = self._leaning(entry)  # strong only thanks to a provisional group: falls with it
             if entry.leans is not None:
                 self._dependents.setdefault(entry.leans, []).append(entry.candidate.index)
-            else:
-                group = self._indirect_group(entry)
-                if group is not None:
-                    self._indirect.setdefault(group, []).append(entry.candidate.index)
+            elif indirect is not None:
+                self._indirect.setdefault(indirect, []).append(entry.candidate.index)
         kernel = self._kernel(entry)
         c = entry.candidate
         decision = self._set(entry, Status.ACCEPTED,
@@ -604,28 +602,25 @@ class ConsistencyVerifier(Verifier):
         """σ0² rests on ``settled_min_samples`` accepted closures (from 20, a quantile estimate is still rough)."""
         return not self.config.calibrate or len(self._units) >= self.config.settled_min_samples
 
-    def _dependent_group(self, entry: _Entry) -> int | None:
-        """The provisional group on the lightest path between ``entry``'s poses, if any (its gate leaned on it)."""
+    def _leaning(self, entry: _Entry) -> tuple[int | None, int | None]:
+        """``(group, indirect)``: the provisional group whose accepted members lie on the lightest path between
+        ``entry``'s poses, if any (its gate leaned on it); else the one whose dependents (or closures that leaned
+        on those) do (its gate leaned on the group through them). Measured on sphere2500 local-group 500 %: such
+        false closures stayed in the measurements a false group's members were judged against once σ0² settled;
+        16 false closures fitted there and stood to the end of the stream."""
         # by graph edge, the group of each accepted member: rebuilt when a status changes or a group grows or goes
         key = (self._status_changes, tuple((g, len(members)) for g, (_, members) in self._groups.items()))
         if self._group_by_edge[0] != key:
             self._group_by_edge = (key, {self._entries[i].edge: g for g, (_, members) in self._groups.items()
                                          for i in members if self._entries[i].status is Status.ACCEPTED})
-        by_edge = self._group_by_edge[1]
         c = entry.candidate
-        return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
-
-    def _indirect_group(self, entry: _Entry) -> int | None:
-        """The provisional group whose dependents (or closures that leaned on those) lie on the lightest path
-        between ``entry``'s poses, if any: its gate leaned on the group through them. Measured on sphere2500
-        local-group 500 %: such false closures stayed in the measurements a false group's members were judged
-        against once σ0² settled; 16 false closures fitted there and stood to the end of the stream."""
-        by_edge = {e: g for g in self._groups
+        path = self._paths.path_edges(c.key_from, c.key_to)
+        group = _first_on(path, self._group_by_edge[1])
+        if group is not None:
+            return group, None
+        through = {e: g for g in self._groups
                    for e in self._live_edges(self._dependents.get(g, []) + self._indirect.get(g, []))}
-        if not by_edge:
-            return None
-        c = entry.candidate
-        return next((by_edge[e] for e in self._paths.path_edges(c.key_from, c.key_to) if e in by_edge), None)
+        return None, _first_on(path, through)
 
     def _provisional_edges(self) -> list[int]:
         """The graph edges of every provisional group and of the closures that leaned on one."""
@@ -1026,6 +1021,11 @@ class ConsistencyVerifier(Verifier):
     @property
     def statuses(self) -> dict[int, Status]:
         return {i: e.status for i, e in self._entries.items()}
+
+
+def _first_on(path: list[int], by_edge: dict[int | None, int]) -> int | None:
+    """The group of the first edge of ``path`` that ``by_edge`` maps to one (None if none)."""
+    return next((by_edge[e] for e in path if e in by_edge), None)
 
 
 def _spread(items: list, n: int) -> list:
