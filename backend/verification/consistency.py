@@ -629,10 +629,13 @@ class ConsistencyVerifier(Verifier):
     def _group_edges(self, group: int) -> list[int]:
         return self._live_edges(self._groups[group][1] + self._dependents.get(group, []))
 
+    def _live(self, indices: list[int]) -> list[_Entry]:
+        """The accepted closures among ``indices``."""
+        return [e for e in (self._entries[i] for i in indices) if e.status is Status.ACCEPTED]
+
     def _live_edges(self, indices: list[int]) -> list[int]:
         """The graph edges of the accepted closures among ``indices``."""
-        return [self._entries[i].edge for i in indices
-                if self._entries[i].status is Status.ACCEPTED and self._entries[i].edge is not None]
+        return [e.edge for e in self._live(indices) if e.edge is not None]
 
     def _conflict_d2(self, entry: _Entry, d2: float) -> float | None:
         """For a candidate the estimate refuses while provisional groups stand: its d² against the measurements
@@ -669,7 +672,7 @@ class ConsistencyVerifier(Verifier):
         alone: dict[int, float] = {}
         with_others: dict[int, float] = {}
         for group, (_, members) in self._groups.items():
-            live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+            live = self._live(members)
             own = self._group_edges(group)
             d2 = self._group_d2(live, prov)
             if d2 is not None:
@@ -731,7 +734,7 @@ class ConsistencyVerifier(Verifier):
             return []
         by_edge = {e: g for g, (_, members, dependents) in self._confirmed.items()
                    for e in self._live_edges(members + dependents)}
-        live = [self._entries[i] for i in self._groups[group][1] if self._entries[i].status is Status.ACCEPTED]
+        live = self._live(self._groups[group][1])
         found = sorted({by_edge[e] for entry in _spread(live, self.config.group_sample)
                         for e in self._paths.path_edges(entry.candidate.key_from, entry.candidate.key_to, hidden)
                         if e in by_edge})
@@ -795,7 +798,7 @@ class ConsistencyVerifier(Verifier):
         """Retract a group (or, with a reason per member, those members) for good; what leaned on it, or was
         rejected while it stood, is judged again."""
         changes: list[Decision] = []
-        live = [self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED]
+        live = self._live(members)
         self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them
         for e in live:
             e.refuted = True
@@ -824,8 +827,7 @@ class ConsistencyVerifier(Verifier):
             e for (_, members, dependents) in early.values() for e in self._live_edges(members + dependents)]
         changes: list[Decision] = []
         for group, (since, members, dependents) in early.items():
-            d2 = self._group_d2([self._entries[i] for i in members if self._entries[i].status is Status.ACCEPTED],
-                                hidden)
+            d2 = self._group_d2(self._live(members), hidden)
             if d2 is not None and d2 > self.gate:
                 self._confirmed.pop(group, None)
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
