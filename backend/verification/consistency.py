@@ -913,7 +913,12 @@ class ConsistencyVerifier(Verifier):
         n = len(cands)
         missing = [(cands[p], cands[q]) for p in range(n) for q in range(p + 1, n)
                    if (cands[p].index, cands[q].index) not in self._pairs]
-        if missing:  # pair results are cached: the estimate each was first tested on decides it
+        # Pair results are cached: the estimate each was first tested on decides it. Known: the cache is keyed in
+        # the order a search meets a pair, and a review's pool (pending first, then support) can meet a batch's pair
+        # reversed and test it again on a newer estimate. Keyed in one order (measured on garage, seed 1): local
+        # 500 % 326 -> 78 false closures, but random 500 % 0 -> 8 and recall 0.999 -> 0.643; with every pair also
+        # tested again after a refutation or a solve, random 500 % held (0, 0.982) but local 500 % ran past 40 min.
+        if missing:
             for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
                 self._pairs[(i.index, j.index)] = bool(d2 <= self.gate)
         adj: list[set[int]] = [set() for _ in range(n)]
