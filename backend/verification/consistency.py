@@ -533,11 +533,10 @@ class ConsistencyVerifier(Verifier):
                 strong = ratio <= self.config.weak_gate_ratio
                 power = (f"prediction/measurement variance {ratio:.1f}" if strong else
                          f"a weak gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g})")
-                why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
                 beaten = strong and self._beaten(entry)
                 if beaten:
                     strong, power = False, f"{power}, inconsistent with {beaten} closure(s) that won over it"
-                    why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
+                why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
                 if strong or (index in clique and len(clique) >= self.config.min_support):
                     if not strong:
                         entry.group = self._group_of(clique)
@@ -716,8 +715,7 @@ class ConsistencyVerifier(Verifier):
                 for i in dependents:
                     self._entries[i].leans = None
                 # what leaned on it only through its dependents is hidden with it when it is judged again
-                dependents = dependents + [i for i in self._indirect.pop(group, [])
-                                           if self._entries[i].status is Status.ACCEPTED]
+                dependents = dependents + [e.candidate.index for e in self._live(self._indirect.pop(group, []))]
                 self._confirmed[group] = (since, members, dependents)
                 if not self.settled:
                     self._early[group] = (since, members, dependents)
@@ -749,8 +747,8 @@ class ConsistencyVerifier(Verifier):
         for group in groups:
             since, members, dependents = self._confirmed.pop(group)
             self._early.pop(group, None)
-            live = [i for i in members if self._entries[i].status is Status.ACCEPTED]
-            leaning = [i for i in dependents if self._entries[i].status is Status.ACCEPTED]
+            live = [e.candidate.index for e in self._live(members)]
+            leaning = [e.candidate.index for e in self._live(dependents)]
             for i in live:
                 self._entries[i].group = group
             for i in leaning:
