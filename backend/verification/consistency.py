@@ -51,6 +51,10 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    is refuted), if the estimate strains some odometry factor beyond the retraction quantile, the verifier asks the
    session (``resolve_reason``) to solve again from dead reckoning, at most once every ``resolve_every`` reviews;
    the session keeps that solution only if the graph's error at least halves there.
+9. A batch test (``batch_check``, off by default): at full checks, clusters of confirmed groups (closures whose
+   ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
+   provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
+   offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -66,6 +70,8 @@ from typing import Literal, Protocol
 import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
 from backend.factors.specs import RobustKernel
@@ -116,6 +122,27 @@ class ConsistencyConfig(BaseModel):
                               "(reviews), and only if a closure came or went since its last gate.")
     default_kernel: KernelName = Field(default="cauchy")
     group_sample: int = Field(default=7, ge=1, description="Closures of a provisional group tested at a check.")
+    batch_check: bool = Field(default=False, description="At full checks once σ0² has settled, test clusters of "
+                              "confirmed groups (:func:`_clusters`) in batch: the least-squares minimum of the "
+                              "measurements without the provisional groups may grow by at most the retraction "
+                              "quantile of a cluster's degrees of freedom, over σb² (``batch_calibrate``), when it "
+                              "joins them (Levenberg-Marquardt, Gaussian noise). A false group at one rigid offset "
+                              "can fit closure by closure and fail as a whole. Off by default: measured (seed 1) on "
+                              "manhattan local-group 500 %, 59 -> 29 false closures and recall 0.948 -> 0.959, but "
+                              "intel local-group 500 % recall 0.992 -> 0.985 and 1.5x the CPU on manhattan.")
+    batch_calibrate: bool = Field(default=True, description="σb² is the batch test's own variance factor "
+                                  "(:meth:`ConsistencyVerifier._batch_factor`); without it, σ0². Measured with σ0² "
+                                  "(seed 1): manhattan local-group 500 % 0-2 false closures, recall 0.963, but "
+                                  "sphere2500 local-group 500 % recall 0.995 -> 0.974 (ATE 0.21 -> 0.60 m) and intel "
+                                  "random-group 100 % 0.992 -> 0.980: σ0² is calibrated on path bounds, looser "
+                                  "than a solve (intel's true clusters grew by up to 1.8x their χ²(0.9999) quantile "
+                                  "over it).")
+    batch_per_check: int = Field(default=8, ge=1, description="Clusters tested in batch at one full check: those "
+                                 "never tested first, then those that came closest to failing.")
+    batch_recheck_after: int = Field(default=100, ge=1, description="Reviews before a cluster is tested again.")
+    cluster_gap: int = Field(default=2, ge=0, description="Closures of a group whose earlier poses and later poses "
+                             "are both within this many keys of another's are one cluster (a claim that one stretch "
+                             "of trajectory meets another) in the batch test.")
     confirm_after: int = Field(default=50, ge=0, description="Reviews a provisional group stands before it can "
                                "be confirmed (once σ0² is calibrated).")
     hypothesis_margin: float = Field(default=9.0, gt=0, description="Of two conflicting provisional groups, the "
@@ -250,6 +277,8 @@ class ConsistencyVerifier(Verifier):
         self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
+        self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
+        self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
         self._strain_at = 0  # ... when the odometry's strain was last found (not again until more are)
         self._strain_next = False  # a group was refuted: look for strain at the next review
         self._resolve: str | None = None  # what resolve_reason returns once
@@ -268,6 +297,7 @@ class ConsistencyVerifier(Verifier):
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
+                              "_batch_tests": {}, "_batch_units": [],
                               **state,
                               "_group_by_edge": ((), {})})
 
@@ -342,6 +372,8 @@ class ConsistencyVerifier(Verifier):
             self._groups_changed = False
         if full and self._early and self.settled:
             changes += self._judge_early()
+        if full and self.config.batch_check and self._confirmed and self.settled:
+            changes += self._batch_check()
         if full:
             changes += self._readmit()
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
@@ -816,6 +848,89 @@ class ConsistencyVerifier(Verifier):
         self._requeue_rejected(since)
         return changes
 
+    def _batch_check(self) -> list[Decision]:
+        """Test the clusters of confirmed groups that are due in batch (``batch_check``): together first, one
+        by one only if together they fail. A cluster that fails alone is retracted for good, and what leaned on
+        its group or was rejected while it stood is judged again."""
+        due = self._due_clusters()
+        if not due:
+            return []
+        prov = self._provisional_edges()
+        base = self._paths.least_squares(self._view.estimate(), prov)
+        if base is None:
+            return []
+        # until σb² is known, every cluster is tested alone: each test calibrates it
+        together = self._growth(base, prov, [e for _, cluster, _ in due for e in cluster]) if (
+            len(due) > 1 and np.isfinite(self._batch_factor())) else None
+        if together is not None and not self._fails(*together):
+            for _, cluster, _ in due:  # every one fits at least as well as the set
+                self._batch_tests[cluster[0].candidate.index] = (self._reviews, self._batch_ratio(together))
+            self._batch_pass(together)
+            return []
+        for since, cluster, dependents in due:
+            found = self._growth(base, prov, cluster)
+            self._batch_tests[cluster[0].candidate.index] = (self._reviews, self._batch_ratio(found))
+            if found is not None and self._fails(*found):
+                grow, dof = found
+                why = (f"refuted by the batch test: its cluster of {len(cluster)} raises the least-squares minimum of "
+                       f"the measurements without provisional groups by Δχ²/σb²={grow / self._batch_factor():.1f} > "
+                       f"χ²({dof}, {self.config.retract_probability})="
+                       f"{_chi2_quantile(self.config.retract_probability, dof):.1f} (σb²={self._batch_factor():.3g})")
+                # the minimum held the refuted cluster: the rest wait for the next check
+                return self._refute(since, [e.candidate.index for e in cluster], dependents,
+                                    {e.candidate.index: why for e in cluster})
+            self._batch_pass(found)
+        return []
+
+    def _batch_factor(self) -> float:
+        """σb², the variance factor of the batch test: the ``calibration_quantile`` of the growths of the tests
+        passed over their χ² quantile (σ0² is calibrated on path bounds, looser than a solve: measured at the end
+        of intel local-group 500 %, true clusters grew by up to 1.8x their χ²(0.9999) quantile over σ0²). Inf
+        until ``calibration_min_samples`` tests passed: until then no cluster fails. σ0² without ``batch_calibrate``."""
+        if not self.config.batch_calibrate:
+            return self.variance_factor
+        if len(self._batch_units) < self.config.calibration_min_samples:
+            return float("inf")
+        window = sorted(self._batch_units[-self.config.calibration_window:])
+        return linear_quantile(window, self.config.calibration_quantile)
+
+    def _fails(self, grow: float, dof: int) -> bool:
+        return grow / self._batch_factor() > _chi2_quantile(self.config.retract_probability, dof)
+
+    def _batch_ratio(self, found: tuple[float, int] | None) -> float:
+        """Growth over its gate, for scheduling (an uncalibrated test counts as close)."""
+        if found is None:
+            return 0.0
+        factor = self._batch_factor()
+        return 1.0 if not np.isfinite(factor) else found[0] / factor / _chi2_quantile(
+            self.config.retract_probability, found[1])
+
+    def _batch_pass(self, found: tuple[float, int] | None) -> None:
+        if found is not None and found[1]:
+            self._batch_units.append(max(found[0], 0.0) / _chi2_quantile(self.config.calibration_quantile, found[1]))
+
+    def _due_clusters(self) -> list[tuple[int, list[_Entry], list[int]]]:
+        """``(since, cluster, its group's dependents)`` of up to ``batch_per_check`` clusters of confirmed groups
+        (their members and dependents, :func:`_clusters`) due a batch test: never tested first, then those that
+        came within half their quantile ``batch_recheck_after`` reviews ago or more, closest first."""
+        due = []
+        for since, members, dependents in self._confirmed.values():
+            for cluster in _clusters(self._live(members + dependents), self.config.cluster_gap):
+                tested, ratio = self._batch_tests.get(cluster[0].candidate.index, (None, float("inf")))
+                if len(cluster) >= self.config.min_support and (tested is None or (
+                        ratio >= 0.5 and self._reviews - tested >= self.config.batch_recheck_after)):
+                    due.append((-ratio, cluster[0].candidate.index, (since, cluster, dependents)))
+        return [item for *_, item in sorted(due, key=lambda d: d[:2])[:self.config.batch_per_check]]
+
+    def _growth(self, base: tuple[float, gtsam.Values], hidden: list[int], closures: list[_Entry]
+                ) -> tuple[float, int] | None:
+        """``(growth, dof)``: growth of the least-squares minimum ``base`` of the measurements without ``hidden``
+        when ``closures`` join them (uncalibrated χ²), and their degrees of freedom."""
+        without = self._paths.least_squares(base[1], hidden + [e.edge for e in closures if e.edge is not None])
+        if without is None:
+            return None
+        return 2.0 * (base[0] - without[0]), sum(e.dof for e in closures)
+
     def _judge_early(self) -> list[Decision]:
         """Once σ0² has settled, judge the groups confirmed before it had once more, against the measurements
         without any of them (nor the provisional groups): a false group that passed against a rough σ0² (0.98 on
@@ -1026,6 +1141,18 @@ class ConsistencyVerifier(Verifier):
     @property
     def statuses(self) -> dict[int, Status]:
         return {i: e.status for i, e in self._entries.items()}
+
+
+def _clusters(entries: list[_Entry], gap: int) -> list[list[_Entry]]:
+    """``entries`` split into clusters: two closures whose earlier poses and later poses are both within ``gap``
+    keys of each other's are in one (a claim that one stretch of trajectory meets another)."""
+    if not entries:
+        return []
+    ends = np.array([sorted((e.candidate.key_from, e.candidate.key_to)) for e in entries], dtype=np.uint64)
+    ends = ends.astype(np.int64)  # gtsam.Symbol keys stay below 2⁶³
+    near = (np.abs(ends[:, None, 0] - ends[None, :, 0]) <= gap) & (np.abs(ends[:, None, 1] - ends[None, :, 1]) <= gap)
+    count, labels = connected_components(csr_matrix(near), directed=False)
+    return [[e for e, label in zip(entries, labels, strict=True) if label == k] for k in range(count)]
 
 
 def _first_on(path: list[int], by_edge: dict[int | None, int]) -> int | None:

@@ -216,6 +216,7 @@ class PathCovariance:
         self._z: list[gtsam.Pose3] = []  # factor measurement, T_u⁻¹ T_v
         self._Z = np.zeros((1024, 4, 4))  # the same, as matrices (stacked: the odometry's strain)
         self._active: list[bool] = []
+        self._factors: list[gtsam.BetweenFactorPose3 | None] = []  # GTSAM factors, built by least_squares
         self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
         self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
         self._entries = _Entries()
@@ -227,6 +228,12 @@ class PathCovariance:
         # own), most recent first; and which of them each hidden set maps to at the current (version, factors).
         self._masked: list[_Masked] = []
         self._masked_for: tuple[tuple[int, int], dict[tuple[int, ...], _Masked]] = ((-1, -1), {})
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_factors": []}  # a cache of GTSAM objects, rebuilt on demand
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update({**state, "_factors": []})
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -320,6 +327,41 @@ class PathCovariance:
         edges = parent[parent >= 0]
         keys = np.array(self._keys, dtype=np.uint64)
         return keys[self._u[edges]], keys[self._v[edges]], self._Z[edges], self._cov[edges]
+
+    def least_squares(self, values: gtsam.Values, without: Collection[int] = (), max_iterations: int = 50
+                      ) -> tuple[float, gtsam.Values] | None:
+        """The minimum of the factors' error but ``without`` (GTSAM's ½Σ whitened², Gaussian noise of their
+        stated covariances, uncalibrated) and where it lies, by Levenberg-Marquardt from ``values`` with the first
+        pose held there. None when the factors left do not fix every pose (LM's system is singular)."""
+        skip = set(without)
+        graph = gtsam.NonlinearFactorGraph()
+        keys = self._keys
+        for edge in range(self._n_edges):
+            if self._active[edge] and edge not in skip:
+                graph.add(self._factor(edge))
+        init = gtsam.Values()
+        for key in keys:
+            init.insert(int(key), values.atPose3(int(key)))
+        graph.add(gtsam.PriorFactorPose3(int(keys[0]), init.atPose3(int(keys[0])),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+        except RuntimeError:
+            return None
+        return graph.error(result), result
+
+    def _factor(self, edge: int) -> gtsam.BetweenFactorPose3:
+        """Factor ``edge`` as a GTSAM factor with Gaussian noise (built once)."""
+        while len(self._factors) <= edge:
+            self._factors.append(None)
+        if self._factors[edge] is None:
+            keys = self._keys
+            self._factors[edge] = gtsam.BetweenFactorPose3(
+                int(keys[self._u[edge]]), int(keys[self._v[edge]]), self._z[edge],
+                gtsam.noiseModel.Gaussian.Covariance(self._cov[edge]))
+        return self._factors[edge]
 
     def set_active(self, edge: int, active: bool) -> None:
         if self._active[edge] == active:

@@ -725,3 +725,72 @@ def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared
     start = _dead_reckoning(session._active_records(), session.estimate())
     solved = gtsam.LevenbergMarquardtOptimizer(session.graph(), start).optimize()
     assert session.error() <= 1.01 * session.graph().error(solved)
+
+
+def test_least_squares_growth_of_one_closure_is_its_mahalanobis_distance_against_the_exact_marginal():
+    """Adding one closure to a graph (odometry and true closures) raises its least-squares minimum by the
+    closure's d² against GTSAM's exact joint marginal of its poses (to first order: a closure a few σ off); a
+    closure left out is left out of the solve."""
+    g = _graph()
+    X = gtsam.symbol("x", 0)
+    paths, graph, values = PathCovariance(), gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for i, pose in g.initial.items():
+        values.insert(X + i, pose)
+    graph.add(gtsam.PriorFactorPose3(X, g.initial[0], gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    for e in g.edges:
+        paths.add(X + e.i, X + e.j, np.linalg.inv(e.information), g.initial[e.j], e.T_i_j)
+        graph.add(gtsam.BetweenFactorPose3(X + e.i, X + e.j, e.T_i_j, gtsam.noiseModel.Gaussian.Information(
+            e.information)))
+    solved = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    base = paths.least_squares(values)
+    assert base[0] == pytest.approx(graph.error(solved), rel=1e-6)
+    a, b = X + 10, X + 35
+    P = gtsam.Marginals(graph, solved).jointMarginalCovariance(gtsam.KeyVector([a, b])).fullMatrix()
+    T_a, T_b = solved.atPose3(a), solved.atPose3(b)
+    R_z = np.diag([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3])
+    for scale in (0.1, 0.3):
+        z = T_a.between(T_b).compose(gtsam.Pose3.Expmap(scale * np.array([0.02, -0.01, 0.03, 0.2, -0.1, 0.15])))
+        edge = paths.add(a, b, R_z, T_b, z)
+        e, Ha, Hb = between_jacobians(T_a, T_b, z)
+        H = np.hstack([Ha, Hb])
+        d2 = float(e @ np.linalg.solve(H @ P @ H.T + R_z, e))
+        assert 2 * (paths.least_squares(values)[0] - base[0]) == pytest.approx(d2, rel=0.05)
+        assert paths.least_squares(values, [edge])[0] == pytest.approx(base[0], rel=1e-6)
+        paths.set_active(edge, False)
+
+
+def test_clusters_join_closures_whose_ends_both_lie_near_each_others():
+    """One cluster per claim that a stretch of trajectory meets another: both ends within ``gap`` keys."""
+    from backend.verification.consistency import _clusters
+
+    def entry(i: int, j: int):
+        key = gtsam.symbol("x", 0)
+        candidate = Candidate(index=i * 1000 + j, key_from=key + j, key_to=key + i, T_from_to=gtsam.Pose3(),
+                              noise_model=gtsam.noiseModel.Isotropic.Sigma(6, 0.1), spec=None)
+        return type("E", (), {"candidate": candidate})()
+
+    stretch = [entry(30 + k, 1 + k) for k in range(0, 6, 2)]  # every other pose: within a gap of 2
+    other = [entry(200 + k, 100 + k) for k in range(2)]
+    lone = [entry(200, 1)]
+    clusters = _clusters(stretch + other + lone, 2)
+    assert sorted(len(c) for c in clusters) == [1, 2, 3]
+    assert sorted(len(c) for c in _clusters(stretch, 1)) == [1, 1, 1]
+
+
+def test_the_batch_test_refutes_false_groups_that_fit_closure_by_closure(shared_datasets):
+    """manhattan (shared), local-group 500 %, its first 2,300 poses: false groups at one rigid offset 23-39 poses
+    on fit the odometry closure by closure (d²/σ0² 16-27) and are confirmed; 39 false closures stand at pose 2,300
+    (measured). With the batch test over σ0² (``batch_check``, ``batch_calibrate=False``) clusters of them raise the
+    least-squares minimum beyond their quantile and are refuted: 2 stand, and more true closures are accepted
+    (measured: 44 of the 45 closures it refuted were false; 1,197 against 1,177 of 1,246 true ones accepted)."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("manhattan")
+    batches, _ = outliers.labelled_stream(graph, "local-group", 5.0, 1)
+    session = _run(batches[:2300], ConsistencyVerifier(ConsistencyConfig(batch_check=True, batch_calibrate=False)))
+    refuted = [d for d in session.decisions if "refuted by the batch test" in d.reason]
+    assert sum(outliers.is_false(d.id) for d in refuted) >= 0.9 * len(refuted) >= 36
+    status = _status(session)
+    assert sum(outliers.is_false(k) and v == "accepted" for k, v in status.items()) <= 5
+    trues = [v for k, v in status.items() if outliers.is_true(k)]
+    assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
