@@ -332,7 +332,7 @@ class PathCovariance:
                       ) -> tuple[float, gtsam.Values] | None:
         """The minimum of the factors' error but ``without`` (GTSAM's ½Σ whitened², Gaussian noise of their
         stated covariances, uncalibrated) and where it lies, by Levenberg-Marquardt from ``values`` with the first
-        pose held there. None when the factors left do not fix every pose (LM's system is singular)."""
+        pose held there. None if GTSAM's solve fails (factors left that do not fix every pose may make it)."""
         skip = set(without)
         graph = gtsam.NonlinearFactorGraph()
         keys = self._keys
