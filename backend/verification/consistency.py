@@ -129,7 +129,8 @@ class ConsistencyConfig(BaseModel):
                               "joins them (Levenberg-Marquardt, Gaussian noise). A false group at one rigid offset "
                               "can fit closure by closure and fail as a whole. Off by default: measured (seed 1) on "
                               "manhattan local-group 500 %, 59 -> 29 false closures and recall 0.948 -> 0.959, but "
-                              "intel local-group 500 % recall 0.992 -> 0.985 and 1.5x the CPU on manhattan.")
+                              "intel local-group 500 % recall 0.992 -> 0.985, and twice the CPU on manhattan random "
+                              "10 % (15-17 -> 31-33 s, side by side), 1.6x on intel.")
     batch_calibrate: bool = Field(default=True, description="σb² is the batch test's own variance factor "
                                   "(:meth:`ConsistencyVerifier._batch_factor`); without it, σ0². Measured with σ0² "
                                   "(seed 1): manhattan local-group 500 % 0-2 false closures, recall 0.963, but "
