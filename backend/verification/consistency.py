@@ -29,7 +29,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 6. Calibration: every χ² test but the pairwise one is taken over σ0², the variance factor of the stated
    covariances, estimated from the innovations of accepted closures (``calibration_quantile``; clipped to
    ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
-   false closures its data rules out. Before the first loop closes there is nothing to calibrate with. While
+   false closures its data rules out. Before the first loop closes there is nothing to calibrate with. σ0² rises
+   as closures arrive, so a candidate the gate rejected is judged again (at a full check) once its d² over the
+   risen σ0² would pass. While
    provisional groups stand, an innovation is measured against the measurements without them: a false group
    bends the estimate, and true closures measured on it would loosen σ0² until more false groups pass.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
@@ -278,6 +280,8 @@ class ConsistencyVerifier(Verifier):
         self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
+        self._gate_rejected: list[int] = []  # candidates the gate rejected, while they may pass at a higher σ0²
+        self._regated_factor: float | None = None  # σ0² at the last _regate_rejected
         self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
         self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
         self._strain_at = 0  # ... when the odometry's strain was last found (not again until more are)
@@ -298,7 +302,7 @@ class ConsistencyVerifier(Verifier):
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
-                              "_batch_tests": {}, "_batch_units": [],
+                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": [], "_regated_factor": None,
                               **state,
                               "_group_by_edge": ((), {})})
 
@@ -319,7 +323,7 @@ class ConsistencyVerifier(Verifier):
                 self._pending.append(c.index)
                 self._set(entry, Status.PENDING, self._conflict_reason(c, d2, conflict))
             elif d2 > self.gate:
-                self._set(entry, Status.REJECTED, self._reject_reason(c, d2))
+                self._reject(entry, d2)
             elif ratio <= self.config.weak_gate_ratio:
                 strong.append((c.index, d2, ratio))
             else:
@@ -377,6 +381,7 @@ class ConsistencyVerifier(Verifier):
             changes += self._batch_check()
         if full:
             changes += self._readmit()
+            self._regate_rejected()
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
         return [d for d in changes if last[d.candidate.index] is d]
 
@@ -519,6 +524,34 @@ class ConsistencyVerifier(Verifier):
         return (f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {self.config.gate_probability})={self.gate:.1f} against "
                 "the current estimate")
 
+    def _reject(self, entry: _Entry, d2: float) -> Decision | None:
+        """Reject a candidate the gate refuses; it is judged again if σ0² rises until its d² would pass
+        (:meth:`_regate_rejected`)."""
+        self._gate_rejected.append(entry.candidate.index)
+        return self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
+
+    def _regate_rejected(self) -> None:
+        """Candidates the gate rejected while σ0² read lower, whose d² over today's σ0² would pass, are judged
+        again from the next review (the estimate and paths may have moved, so only a fresh gate decides). σ0² is
+        a quantile estimate that grows as closures arrive: measured on manhattan random 10 %, true closures
+        82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); it settles near 0.66, where they pass."""
+        risen = self._regated_factor is None or self.variance_factor > self._regated_factor
+        self._regated_factor = self.variance_factor
+        if not risen:
+            return
+        pending, kept, again = set(self._pending), [], []
+        for index in self._gate_rejected:
+            entry = self._entries[index]
+            if entry.status is not Status.REJECTED or entry.refuted or index in pending:
+                continue
+            (again if entry.raw_d2 / self.variance_factor <= self.gate else kept).append(index)
+        self._gate_rejected = kept
+        for index in again:
+            entry = self._entries[index]
+            entry.gated, entry.reviews = None, 0
+        if again:
+            self._pending = sorted(self._pending + again)
+
     def _judge_pending(self) -> list[Decision]:
         changes: list[Decision | None] = []
         weak: list[tuple[int, float, float]] = []
@@ -544,7 +577,7 @@ class ConsistencyVerifier(Verifier):
                 entry.gated = (self._paths.version, d2, ratio)
             _, d2, ratio = entry.gated
             if d2 > self.gate:
-                changes.append(self._set(entry, Status.REJECTED, self._reject_reason(c, d2)))
+                changes.append(self._reject(entry, d2))
                 continue
             weak.append((index, d2, ratio))
         still: list[int] = []

@@ -637,6 +637,27 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
 
 
+def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_judged_again(shared_datasets,
+                                                                                           monkeypatch):
+    """intel (shared intel.g2o), random 10 %, seed 1: σ0² is a quantile estimate that rises from 0.0155 to 0.0176
+    as closures arrive. True closures the gate rejected at d²/σ0² 28.1-30.7 (> 27.9) are judged again once their d²
+    over the risen σ0² would pass, and accepted on a fresh gate (measured: 3); without that they stay rejected."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("intel")
+    batches, _ = outliers.labelled_stream(graph, "random", 0.1, 1)
+    session = _run(batches)
+    status = _status(session)
+    gated_out = {d.id for d in session.decisions
+                 if d.status == "rejected" and "against the current estimate" in d.reason}
+    again = sorted(k for k in gated_out if status[k] == "accepted")
+    assert len(again) >= 2 and all(outliers.is_true(k) for k in again)
+    assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+    monkeypatch.setattr(ConsistencyVerifier, "_regate_rejected", lambda self: None)
+    without = _status(_run(batches))
+    assert [without[k] for k in again] == ["rejected"] * len(again)
+
+
 def test_closures_that_lean_on_a_group_through_its_dependents_are_hidden_when_it_is_judged_again():
     """sphere2500 (GTSAM's file), local-group 500 %, its first 250 poses: a false group between poses 5-23 and
     28-50 joined a true group before σ0² settled; false closures of the same claim were accepted on strong gates
