@@ -280,7 +280,7 @@ class ConsistencyVerifier(Verifier):
         self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
-        self._gate_rejected: list[int] = []  # candidates the gate rejected, while they may pass at a higher σ0²
+        self._gate_rejected: dict[int, None] = {}  # candidates the gate rejected that may pass at a higher σ0²
         self._regated_factor: float | None = None  # σ0² at the last _regate_rejected
         self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
         self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
@@ -302,7 +302,7 @@ class ConsistencyVerifier(Verifier):
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
-                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": [], "_regated_factor": None,
+                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": {}, "_regated_factor": None,
                               **state,
                               "_group_by_edge": ((), {})})
 
@@ -527,24 +527,29 @@ class ConsistencyVerifier(Verifier):
     def _reject(self, entry: _Entry, d2: float) -> Decision | None:
         """Reject a candidate the gate refuses; it is judged again if σ0² rises until its d² would pass
         (:meth:`_regate_rejected`)."""
-        self._gate_rejected.append(entry.candidate.index)
+        if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1)
+            self._gate_rejected[entry.candidate.index] = None
         return self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
 
     def _regate_rejected(self) -> None:
         """Candidates the gate rejected while σ0² read lower, whose d² over today's σ0² would pass, are judged
         again from the next review (the estimate and paths may have moved, so only a fresh gate decides). σ0² is
         a quantile estimate that grows as closures arrive: measured on manhattan random 10 %, true closures
-        82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); it settles near 0.66, where they pass."""
+        82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); from pose 500 on it reads 0.66-0.74,
+        where they pass."""
         risen = self._regated_factor is None or self.variance_factor > self._regated_factor
         self._regated_factor = self.variance_factor
         if not risen:
             return
-        pending, kept, again = set(self._pending), [], []
+        pending, kept, again = set(self._pending), {}, []
         for index in self._gate_rejected:
             entry = self._entries[index]
             if entry.status is not Status.REJECTED or entry.refuted or index in pending:
                 continue
-            (again if entry.raw_d2 / self.variance_factor <= self.gate else kept).append(index)
+            if entry.raw_d2 / self.variance_factor <= self.gate:
+                again.append(index)
+            else:
+                kept[index] = None
         self._gate_rejected = kept
         for index in again:
             entry = self._entries[index]
