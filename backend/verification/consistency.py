@@ -280,7 +280,9 @@ class ConsistencyVerifier(Verifier):
         self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
-        self._gate_rejected: dict[int, None] = {}  # candidates the gate rejected that may pass at a higher σ0²
+        # candidates whose latest decision is a gate rejection that a higher σ0² could turn (ordered: a set's order
+        # would depend on hashing)
+        self._gate_rejected: dict[int, None] = {}
         self._regated_factor: float | None = None  # σ0² at the last _regate_rejected
         self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
         self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
@@ -527,9 +529,10 @@ class ConsistencyVerifier(Verifier):
     def _reject(self, entry: _Entry, d2: float) -> Decision | None:
         """Reject a candidate the gate refuses; it is judged again if σ0² rises until its d² would pass
         (:meth:`_regate_rejected`)."""
+        decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1)
             self._gate_rejected[entry.candidate.index] = None
-        return self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
+        return decision
 
     def _regate_rejected(self) -> None:
         """Candidates the gate rejected while σ0² read lower, whose d² over today's σ0² would pass, are judged
@@ -541,17 +544,11 @@ class ConsistencyVerifier(Verifier):
         self._regated_factor = self.variance_factor
         if not risen:
             return
-        pending, kept, again = set(self._pending), {}, []
-        for index in self._gate_rejected:
-            entry = self._entries[index]
-            if entry.status is not Status.REJECTED or entry.refuted or index in pending:
-                continue
-            if entry.raw_d2 / self.variance_factor <= self.gate:
-                again.append(index)
-            else:
-                kept[index] = None
-        self._gate_rejected = kept
+        pending = set(self._pending)  # requeued since (_requeue_rejected): judged again already
+        again = [i for i in self._gate_rejected if i not in pending and
+                 self._entries[i].raw_d2 / self.variance_factor <= self.gate]
         for index in again:
+            del self._gate_rejected[index]
             entry = self._entries[index]
             entry.gated, entry.reviews = None, 0
         if again:
@@ -1169,6 +1166,7 @@ class ConsistencyVerifier(Verifier):
     def _set(self, entry: _Entry, status: Status, reason: str, kernel: RobustKernel | None = None
              ) -> Decision | None:
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
+        self._gate_rejected.pop(entry.candidate.index, None)  # the latest gate rejections only
         self._status_changes += 1
         if status is Status.RETRACTED:
             self._retractions += 1
