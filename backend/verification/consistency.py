@@ -549,10 +549,7 @@ class ConsistencyVerifier(Verifier):
                  self._entries[i].raw_d2 / self.variance_factor <= self.gate]
         for index in again:
             del self._gate_rejected[index]
-            entry = self._entries[index]
-            entry.gated, entry.reviews = None, 0
-        if again:
-            self._pending = sorted(self._pending + again)
+        self._requeue(again)
 
     def _judge_pending(self) -> list[Decision]:
         changes: list[Decision | None] = []
@@ -1013,12 +1010,17 @@ class ConsistencyVerifier(Verifier):
     def _requeue_rejected(self, since: int) -> None:
         """Candidates the gate rejected since review ``since`` (a refuted group may have bent the estimate they
         were judged against) are judged again from the next review on."""
-        for index, entry in self._entries.items():
-            if (entry.status is Status.REJECTED and not entry.refuted and entry.batch >= since
-                    and index not in self._pending):
-                entry.gated, entry.reviews = None, 0
-                self._pending.append(index)
-        self._pending.sort()
+        pending = set(self._pending)
+        self._requeue([index for index, entry in self._entries.items() if entry.status is Status.REJECTED
+                       and not entry.refuted and entry.batch >= since and index not in pending])
+
+    def _requeue(self, indices: list[int]) -> None:
+        """Rejected candidates back in the pending pool, gated afresh from the next review (their status stays
+        until they are judged)."""
+        for index in indices:
+            entry = self._entries[index]
+            entry.gated, entry.reviews = None, 0
+        self._pending = sorted(self._pending + indices)
 
     def _link(self, entry: _Entry, active: bool) -> None:
         c = entry.candidate
