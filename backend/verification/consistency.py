@@ -280,9 +280,7 @@ class ConsistencyVerifier(Verifier):
         self._confirmed: dict[int, tuple[int, list[int], list[int]]] = {}
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
-        # candidates whose latest decision is a gate rejection that a higher σ0² could turn (ordered: a set's order
-        # would depend on hashing)
-        self._gate_rejected: dict[int, None] = {}
+        self._gate_rejected: set[int] = set()  # candidates whose latest decision is a gate rejection σ0² could turn
         self._regated_factor: float | None = None  # σ0² at the last _regate_rejected
         self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
         self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
@@ -304,7 +302,7 @@ class ConsistencyVerifier(Verifier):
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
-                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": {}, "_regated_factor": None,
+                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(), "_regated_factor": None,
                               **state,
                               "_group_by_edge": ((), {})})
 
@@ -531,7 +529,7 @@ class ConsistencyVerifier(Verifier):
         (:meth:`_regate_rejected`)."""
         decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1)
-            self._gate_rejected[entry.candidate.index] = None
+            self._gate_rejected.add(entry.candidate.index)
         return decision
 
     def _regate_rejected(self) -> None:
@@ -547,8 +545,7 @@ class ConsistencyVerifier(Verifier):
         pending = set(self._pending)  # requeued since (_requeue_rejected): judged again already
         again = [i for i in self._gate_rejected if i not in pending and
                  self._entries[i].raw_d2 / self.variance_factor <= self.gate]
-        for index in again:
-            del self._gate_rejected[index]
+        self._gate_rejected.difference_update(again)
         self._requeue(again)
 
     def _judge_pending(self) -> list[Decision]:
@@ -1168,7 +1165,7 @@ class ConsistencyVerifier(Verifier):
     def _set(self, entry: _Entry, status: Status, reason: str, kernel: RobustKernel | None = None
              ) -> Decision | None:
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
-        self._gate_rejected.pop(entry.candidate.index, None)  # the latest gate rejections only
+        self._gate_rejected.discard(entry.candidate.index)  # the latest gate rejections only
         self._status_changes += 1
         if status is Status.RETRACTED:
             self._retractions += 1
