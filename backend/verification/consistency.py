@@ -31,9 +31,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
    false closures its data rules out. Before the first loop closes there is nothing to calibrate with. σ0² rises
    as closures arrive, so a candidate the gate rejected is judged again (at a full check) once its d² over the
-   risen σ0² would pass. While
-   provisional groups stand, an innovation is measured against the measurements without them: a false group
-   bends the estimate, and true closures measured on it would loosen σ0² until more false groups pass.
+   risen σ0² would pass. While provisional groups stand, an innovation is measured against the measurements
+   without them: a false group bends the estimate, and true closures measured on it would loosen σ0² until more
+   false groups pass.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
