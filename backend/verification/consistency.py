@@ -57,6 +57,13 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
    offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
+10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s
+   (intel: 3 of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a
+   stream with as many false candidates as true ones cost a clean stream its true tails. While few new candidates
+   fail their first gate at the strict quantile, every test taken at the gate quantile (the pairwise test too) or
+   at the retraction quantile is taken at the clean quantiles instead. The failures are counted at the strict
+   gate whichever quantiles are in force, so a clean stream does not read cleaner for being judged as one, and only
+   once σ0² is calibrated below 1: above, the gate may be blind to what the stated covariances overstate.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -64,6 +71,7 @@ A front-end's ``score`` and ``source`` are quoted in the reasons but never chang
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
@@ -74,7 +82,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from backend.factors.specs import RobustKernel
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
@@ -98,6 +106,29 @@ class ConsistencyConfig(BaseModel):
     gate_probability: float = Field(default=0.9999, gt=0, lt=1, description="χ² gate of a new candidate.")
     retract_probability: float = Field(default=0.999999, gt=0, lt=1,
                                        description="Whitened residual of an accepted closure that retracts it.")
+    clean_gate_probability: float = Field(default=1 - 1e-11, gt=0, lt=1, description="Every test taken at "
+                                          "``gate_probability`` (the pairwise test too), while the stream is clean: "
+                                          "χ²(6)=63.2, the d²/σ0² intel's largest true innovation reads at the end "
+                                          "of random 10 % (seed 1).")
+    clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
+                                             "``retract_probability``, while the stream is clean (χ²(6)=73.3).")
+    clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
+                              "their first gate (at ``gate_probability``) number at most this many per candidate "
+                              "that passed it, among the last ``contamination_window``; 0 (default): never. "
+                              "Measured (seed 1): on the 10 % rows intel accepts all 785 true closures (recall "
+                              "0.996 -> 1.0, ATE 5.2 -> 0.11 mm, the outlier-free 0.11) and manhattan random 10 % "
+                              "reads recall 0.967 -> 0.992, ATE 0.859 -> 0.807 m. Off by default: manhattan local "
+                              "10 % keeps 2 false closures (0 strict), one let in by a clique under the clean "
+                              "pairwise test, one the strict retraction removes at whitened residual² 42.9 (intel's "
+                              "true 346->1375 reads 41.5); and garage random 500 % reads clean from pose 727 (3 of "
+                              "206 first gates failed, 21 of 2,000 by pose 900) while σ0² reads 0.93-1.0, 1,000x "
+                              "above where it settles: the strict gate passes nearly every false candidate there.")
+    contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
+                                      "read over.")
+    contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
+    clean_confidence: float = Field(default=0.99, gt=0, lt=1, description="The stream is clean only when the "
+                                    "upper bound of this confidence (Wilson's) on its share of failed first gates "
+                                    "is within ``clean_odds``.")
     covariance: Literal["path", "newest", "joint"] = Field(default="path")
     refine_weak: bool = Field(default=False, description="Re-gate a weakly gated pending candidate once with iSAM2's "
                               "exact joint marginal, at its first review (its poses exist then); 3.5 ms a call on "
@@ -250,14 +281,21 @@ class ConsistencyVerifier(Verifier):
 
     def __init__(self, config: ConsistencyConfig | None = None) -> None:
         self.config = config or ConsistencyConfig()
-        self.gate = float(chi2.ppf(self.config.gate_probability, 6))
+        self._strict = (self.config.gate_probability, self.config.retract_probability)
+        self._clean = (self.config.clean_gate_probability, self.config.clean_retract_probability)
+        self._gate_p, self._retract_p = self._strict
+        self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
         self.retract_gate = float(chi2.ppf(self.config.retract_probability, 6))
+        self._first_gates: list[bool] = []  # failed the strict gate, per new candidate: the stream's contamination
+        self._failed_first = 0  # ... of them True
+        self._clean_z = float(norm.ppf(self.config.clean_confidence))
+        self._regated_threshold: float | None = None  # gate·σ0² at the last _regate_rejected
         self._entries: dict[int, _Entry] = {}
         self._pending: list[int] = []
         self._reviews = 0
         self._marginals: dict[int, np.ndarray] = {}
         self._poses: dict[int, gtsam.Pose3] = {}
-        self._pairs: dict[tuple[int, int], bool] = {}
+        self._pairs: dict[tuple[int, int], float] = {}  # PCM d² of a pair, tested against today's gate
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._status_changes = 0
@@ -281,7 +319,6 @@ class ConsistencyVerifier(Verifier):
         self._reopened: set[int] = set()  # re-opened groups: each member must pass the gate at their judgement
         self._retractions = 0  # closures retracted so far
         self._gate_rejected: set[int] = set()  # candidates whose latest decision is a gate rejection σ0² could turn
-        self._regated_factor: float | None = None  # σ0² at the last _regate_rejected
         self._batch_tests: dict[int, tuple[int, float]] = {}  # cluster (its first member) -> (review, growth/gate)
         self._batch_units: list[float] = []  # growth / χ²(dof) quantile of every batch test passed: σb² samples
         self._strain_at = 0  # ... when the odometry's strain was last found (not again until more are)
@@ -302,9 +339,14 @@ class ConsistencyVerifier(Verifier):
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
-                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(), "_regated_factor": None,
+                              "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(),
+                              "_regated_threshold": None, "_first_gates": [], "_gate_p": self._strict[0],
+                              "_retract_p": self._strict[1],
                               **state,
                               "_group_by_edge": ((), {})})
+        self._failed_first = sum(self._first_gates)
+        # checkpoints before the clean gate kept pair verdicts, not d²: a verdict stays what it was
+        self._pairs = {k: (0.0 if v else math.inf) if isinstance(v, bool) else v for k, v in self._pairs.items()}
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -315,6 +357,8 @@ class ConsistencyVerifier(Verifier):
             entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
             entry.reviews = 1
             _, S, d2 = self.innovation(c, view)
+            if self.calibrated and self.variance_factor < 1.0:  # else the gate may be blind to what the stated
+                self._count_first_gate(d2 > self.strict_gate)  # covariances overstate (garage's: ~1,000x)
             ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
             entry.gated = (self._paths.version, d2, ratio)
             conflict = self._conflict_d2(entry, d2)
@@ -335,21 +379,49 @@ class ConsistencyVerifier(Verifier):
             clique = set(self._max_clique([i for i, _, _ in strong])) if len(strong) > 1 else {strong[0][0]}
             for index, d2, ratio in strong:
                 entry = self._entries[index]
-                why = (f"{self._d2_text(d2)} ≤ χ²(6, {self.config.gate_probability})={self.gate:.1f}, "
+                why = (f"{self._d2_text(d2)} ≤ χ²(6, {self._gate_p:.12g})={self.gate:.1f}, "
                        f"prediction/measurement variance {ratio:.1f}")
                 if index in clique:
                     self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
                                                if len(strong) > 1 else ""))
                 else:
-                    entry.rivals = tuple(j for j in sorted(clique) if not self._pairs.get((index, j),
-                                                                                         self._pairs.get((j, index))))
+                    entry.rivals = tuple(j for j in sorted(clique) if not self._pair_ok(index, j))
                     self._pending.append(index)
                     self._set(entry, Status.PENDING, f"{_who(entry.candidate)}: {why} but inconsistent with a "
                               f"larger consistent set of {len(clique)} in its batch")
         for c in candidates:
             entry = self._entries[c.index]
             out.append(Decision(c, entry.status, entry.reason, entry.kernel))
+        self._set_mode()
         return out
+
+    @property
+    def clean(self) -> bool:
+        """The stream is clean: of the last ``contamination_window`` new candidates (once σ0² is calibrated, and
+        ``contamination_min`` of them at least), those that failed the strict gate number at most ``clean_odds``
+        per candidate that passed it, at ``clean_confidence``: false candidates need not arrive evenly (a random
+        pair's later pose, where it is inserted, falls late more often than early)."""
+        n = len(self._first_gates)
+        if self.config.clean_odds == 0 or n < self.config.contamination_min:
+            return False
+        share, z = self._failed_first / n, self._clean_z
+        upper = (share + z * z / (2 * n) + z * math.sqrt(share * (1 - share) / n + z * z / (4 * n * n))) / (
+            1 + z * z / n)
+        return upper <= self.config.clean_odds / (1 + self.config.clean_odds)
+
+    def _count_first_gate(self, failed: bool) -> None:
+        self._first_gates.append(failed)
+        self._failed_first += failed
+        if len(self._first_gates) > self.config.contamination_window:
+            self._failed_first -= self._first_gates.pop(0)
+
+    def _set_mode(self) -> None:
+        """Gate (and test pairs) and retract at the clean quantiles while the stream is clean, else at the strict
+        ones. The strict gate counts the failures, so the mode does not feed its own measure."""
+        probabilities = self._clean if self.clean else self._strict
+        if probabilities != (self._gate_p, self._retract_p):
+            self._gate_p, self._retract_p = probabilities
+            self.gate, self.retract_gate = (float(chi2.ppf(p, 6)) for p in probabilities)
 
     def review(self, view: SessionView) -> list[Decision]:
         self._reviews += 1
@@ -521,25 +593,26 @@ class ConsistencyVerifier(Verifier):
         return f"d²={d2:.1f}" if self.variance_factor == 1.0 else f"d²/σ0²={d2:.1f} (σ0²={self.variance_factor:.3g})"
 
     def _reject_reason(self, c: Candidate, d2: float) -> str:
-        return (f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {self.config.gate_probability})={self.gate:.1f} against "
+        return (f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {self._gate_p:.12g})={self.gate:.1f} against "
                 "the current estimate")
 
     def _reject(self, entry: _Entry, d2: float) -> Decision | None:
         """Reject a candidate the gate refuses; it is judged again if σ0² rises until its d² would pass
         (:meth:`_regate_rejected`)."""
         decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
-        if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1)
+        if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1) at today's gate
             self._gate_rejected.add(entry.candidate.index)
         return decision
 
     def _regate_rejected(self) -> None:
-        """Candidates the gate rejected while σ0² read lower, whose d² over today's σ0² would pass, are judged
-        again from the next review (the estimate and paths may have moved, so only a fresh gate decides). σ0² is
-        a quantile estimate that grows as closures arrive: measured on manhattan random 10 %, true closures
-        82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); from pose 500 on it reads 0.66-0.74,
-        where they pass."""
-        risen = self._regated_factor is None or self.variance_factor > self._regated_factor
-        self._regated_factor = self.variance_factor
+        """Candidates the gate rejected while σ0² (or the gate: a clean stream) read lower, whose d² over today's
+        σ0² would pass today's gate, are judged again from the next review (the estimate and paths may have moved,
+        so only a fresh gate decides). σ0² is a quantile estimate that grows as closures arrive: measured on
+        manhattan random 10 %, true closures 82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165);
+        from pose 500 on it reads 0.66-0.74, where they pass."""
+        threshold = self.gate * self.variance_factor  # the raw d² that passes
+        risen = self._regated_threshold is None or threshold > self._regated_threshold
+        self._regated_threshold = threshold
         if not risen:
             return
         pending = set(self._pending)  # requeued since (_requeue_rejected): judged again already
@@ -616,6 +689,11 @@ class ConsistencyVerifier(Verifier):
                                              f"{self.config.min_support} (largest now {len(clique)})"))
         self._pending = still
         return [c for c in changes if c is not None]
+
+    def _pair_ok(self, i: int, j: int) -> bool:
+        """The cached PCM test of a pair, in either order, passes today's gate (untested: it does not)."""
+        d2 = self._pairs.get((i, j), self._pairs.get((j, i)))
+        return d2 is not None and d2 <= self.gate
 
     def _beaten(self, entry: _Entry) -> int:
         """How many of the closures that won over ``entry`` in its batch are still accepted: a strong gate does not
@@ -823,8 +901,8 @@ class ConsistencyVerifier(Verifier):
         """The d² a group's member must fit within on its own, and its name: the retraction quantile, or the
         gate itself (``strict``) for a group re-opened by a later one (:meth:`_appeal`)."""
         if strict:
-            return self.gate, f"χ²(6, {self.config.gate_probability})={self.gate:.1f}"
-        return self.retract_gate, f"χ²(6, {self.config.retract_probability})={self.retract_gate:.1f}"
+            return self.gate, f"χ²(6, {self._gate_p:.12g})={self.gate:.1f}"
+        return self.retract_gate, f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"
 
     def _strays(self, members: list[int], hidden: list[int], strict: bool = False) -> dict[int, float]:
         """Members of a group that passes by its median but fail, each on its own, against the measurements
@@ -1068,11 +1146,14 @@ class ConsistencyVerifier(Verifier):
         # tested again after a refutation or a solve, random 500 % held (0, 0.982) but local 500 % ran past 40 min.
         if missing:
             for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
-                self._pairs[(i.index, j.index)] = bool(d2 <= self.gate)
+                # d² where the gate may change (a clean stream), else the verdict in two shared floats: the cache
+                # holds millions of pairs on garage 500 %
+                self._pairs[(i.index, j.index)] = float(d2) if self.config.clean_odds else (
+                    0.0 if d2 <= self.gate else math.inf)
         adj: list[set[int]] = [set() for _ in range(n)]
         for p in range(n):
             for q in range(p + 1, n):
-                if self._pairs[(cands[p].index, cands[q].index)]:
+                if self._pairs[(cands[p].index, cands[q].index)] <= self.gate:
                     adj[p].add(q)
                     adj[q].add(p)
         best: list[int] = []
@@ -1133,7 +1214,7 @@ class ConsistencyVerifier(Verifier):
             if r2 > self.retract_gate:
                 changes.append(self._set(entry, Status.RETRACTED,
                                          f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
-                                         f"χ²(6, {self.config.retract_probability})={self.retract_gate:.1f}"))
+                                         f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"))
                 self._link(entry, False)
         return changes
 

@@ -639,14 +639,16 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
 
 def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_judged_again(shared_datasets,
                                                                                            monkeypatch):
-    """intel (shared intel.g2o), random 10 %, seed 1: σ0² is a quantile estimate that rises from 0.0155 to 0.0176
-    as closures arrive. True closures the gate rejected at d²/σ0² 28.1-30.7 (> 27.9) are judged again once their d²
-    over the risen σ0² would pass, and accepted on a fresh gate (measured: 3); without that they stay rejected."""
+    """intel (shared intel.g2o), random 10 %, seed 1, at the strict gate (``clean_odds=0``): σ0² is a quantile
+    estimate that rises from 0.0155 to 0.0176 as closures arrive. True closures the gate rejected at d²/σ0²
+    28.1-30.7 (> 27.9) are judged again once their d² over the risen σ0² would pass, and accepted on a fresh gate
+    (measured: 3); without that they stay rejected."""
     from backend import catalogue
 
     graph = catalogue.load_graph("intel")
     batches, _ = outliers.labelled_stream(graph, "random", 0.1, 1)
-    session = _run(batches)
+    strict = ConsistencyConfig(clean_odds=0)
+    session = _run(batches, ConsistencyVerifier(strict))
     status = _status(session)
     gated_out = {d.id for d in session.decisions
                  if d.status == "rejected" and "against the current estimate" in d.reason}
@@ -654,8 +656,64 @@ def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_jud
     assert len(again) >= 2 and all(outliers.is_true(k) for k in again)
     assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
     monkeypatch.setattr(ConsistencyVerifier, "_regate_rejected", lambda self: None)
-    without = _status(_run(batches))
+    without = _status(_run(batches, ConsistencyVerifier(strict)))
     assert [without[k] for k in again] == ["rejected"] * len(again)
+
+
+def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_its_true_closures(shared_datasets):
+    """intel (shared intel.g2o), random 10 %, seed 1: 3 of its 785 true closures read d²/σ0² 32-63 at the end
+    against the strict gate's 27.9 (real closures' tails are heavier than χ²'s), and the strict verifier misses
+    them (measured: 2 gate rejections and 1 retraction; ATE 5.2 mm against the outlier-free 0.11). Few new
+    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (off by default) the stream is clean,
+    and every true closure stands."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("intel")
+    batches, _ = outliers.labelled_stream(graph, "random", 0.1, 1)
+    clean = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25)))
+    assert clean.verifier.clean and clean.verifier.gate == pytest.approx(63.2, abs=0.05)
+    assert any("χ²(6, 0.99999999999)=63.2" in d.reason for d in clean.decisions if d.status == "accepted")
+    strict = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0)))
+    assert not strict.verifier.clean and strict.verifier.gate == pytest.approx(27.86, abs=0.01)
+    for session, missed in ((clean, 0), (strict, 3)):
+        status = _status(session)
+        assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+        assert sum(v != "accepted" for k, v in status.items() if outliers.is_true(k)) == missed
+
+
+def test_a_contaminated_stream_stays_at_the_strict_quantiles(shared_datasets):
+    """intel, random 100 %, seed 1: about one new candidate in two fails its first gate, so the stream is never
+    clean, and it is judged exactly as with the clean quantiles turned off."""
+    from backend import catalogue
+
+    graph = catalogue.load_graph("intel")
+    batches, _ = outliers.labelled_stream(graph, "random", 1.0, 1)
+    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
+    modes = []
+    set_mode = verifier._set_mode
+
+    def record() -> None:
+        set_mode()
+        modes.append(verifier.gate)
+
+    verifier._set_mode = record
+    session = _run(batches, verifier)
+    assert modes and set(modes) == {verifier.strict_gate}
+    strict = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0)))
+    assert [(d.id, d.status, d.reason) for d in session.decisions] == [
+        (d.id, d.status, d.reason) for d in strict.decisions]
+
+
+def test_a_checkpoint_of_pair_verdicts_restores_them_as_they_were():
+    """Checkpoints before the clean quantiles cached a pair's verdict, not its d²: a restored verdict is kept."""
+    verifier = ConsistencyVerifier()
+    state = verifier.export_state()
+    state["_pairs"] = {(1, 2): True, (3, 4): False, (5, 6): 12.5}
+    verifier.restore_state(state)
+    assert verifier._pair_ok(2, 1) and not verifier._pair_ok(3, 4) and verifier._pair_ok(5, 6)
+    assert not verifier._pair_ok(7, 8)
+    verifier.gate = 10.0
+    assert not verifier._pair_ok(5, 6)
 
 
 def test_closures_that_lean_on_a_group_through_its_dependents_are_hidden_when_it_is_judged_again():
