@@ -357,8 +357,9 @@ class ConsistencyVerifier(Verifier):
             entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
             entry.reviews = 1
             _, S, d2 = self.innovation(c, view)
-            if self.calibrated and self.variance_factor < 1.0:  # else the gate may be blind to what the stated
-                self._count_first_gate(d2 > self.strict_gate)  # covariances overstate (garage's: ~1,000x)
+            # counted only once σ0² is below 1: else the gate may be blind to what the stated covariances overstate
+            if self.config.clean_odds and self.calibrated and self.variance_factor < 1.0:
+                self._count_first_gate(d2 > self.strict_gate)
             ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
             entry.gated = (self._paths.version, d2, ratio)
             conflict = self._conflict_d2(entry, d2)
