@@ -61,9 +61,10 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    (intel: 3 of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a
    stream with as many false candidates as true ones cost a clean stream its true tails. While few new candidates
    fail their first gate at the strict quantile, every test taken at the gate quantile (the pairwise test too) or
-   at the retraction quantile is taken at the clean quantiles instead. The failures are counted at the strict
-   gate whichever quantiles are in force, so a clean stream does not read cleaner for being judged as one, and only
-   once σ0² is calibrated below 1: above, the gate may be blind to what the stated covariances overstate.
+   at the retraction quantile (but the optional batch test's) is taken at the clean quantiles instead. The
+   failures are counted at the strict gate whichever quantiles are in force, so a clean stream does not read
+   cleaner for being judged as one, and only once σ0² is calibrated below 1: above, the gate may be blind to what
+   the stated covariances overstate.
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -111,7 +112,8 @@ class ConsistencyConfig(BaseModel):
                                           "χ²(6)=63.2, the d²/σ0² intel's largest true innovation reads at the end "
                                           "of random 10 % (seed 1).")
     clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
-                                             "``retract_probability``, while the stream is clean (χ²(6)=73.3).")
+                                             "``retract_probability`` but the batch test's, while the stream is clean "
+                                             "(χ²(6)=73.3).")
     clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
                               "that passed it, among the last ``contamination_window``; 0 (default): never. "
