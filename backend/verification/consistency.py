@@ -63,8 +63,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    fail their first gate at the strict quantile, every test taken at the gate quantile (the pairwise test too) or
    at the retraction quantile (but the optional batch test's) is taken at the clean quantiles instead. The
    failures are counted at the strict gate whichever quantiles are in force, so a clean stream does not read
-   cleaner for being judged as one, and only once σ0² is calibrated below 1: above, the gate may be blind to what
-   the stated covariances overstate.
+   cleaner for being judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the
+   gate may be blind to what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it
+   settled, 1,000x above where it settles, and the strict gate passed nearly every false candidate).
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -117,14 +118,14 @@ class ConsistencyConfig(BaseModel):
     clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
                               "that passed it, among the last ``contamination_window``; 0 (default): never. "
-                              "Measured (seed 1): on the 10 % rows intel accepts all 785 true closures (recall "
-                              "0.996 -> 1.0, ATE 5.2 -> 0.11 mm, the outlier-free 0.11) and manhattan random 10 % "
-                              "reads recall 0.967 -> 0.992, ATE 0.859 -> 0.807 m. Off by default: manhattan local "
-                              "10 % keeps 2 false closures (0 strict), one let in by a clique under the clean "
-                              "pairwise test, one the strict retraction removes at whitened residual² 42.9 (intel's "
-                              "true 346->1375 reads 41.5); and garage random 500 % reads clean from pose 727 (3 of "
-                              "206 first gates failed, 21 of 2,000 by pose 900) while σ0² reads 0.93-1.0, 1,000x "
-                              "above where it settles: the strict gate passes nearly every false candidate there.")
+                              "Measured at 0.25 (seed 1, against 0): every intel 10 % row accepts all 785 true "
+                              "closures (ATE 5.2 -> 0.11 mm, the outlier-free 0.11); manhattan 10 % rows read recall "
+                              "0.960-0.967 -> 0.975-0.978, ATE 0.854-0.859 -> 0.798-0.818 m; garage random 50 % "
+                              "recall 0.9998 -> 1.0, ATE 3.3 -> 0.3 mm; no row of intel, manhattan, sphere2500 or "
+                              "garage accepts a false closure it did not at 0, and rows with more false candidates "
+                              "never read clean (intel random 100 %: 765 of 1,433 first gates failed). Off by "
+                              "default: w10000 random 10 % reads recall 1.0 -> 0.9939 and ATE 1.3 -> 70.8 mm (clean "
+                              "from its 91st decide to its 4,597th, then flipping 4 times by its 5,756th).")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -359,8 +360,9 @@ class ConsistencyVerifier(Verifier):
             entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
             entry.reviews = 1
             _, S, d2 = self.innovation(c, view)
-            # counted only once σ0² is below 1: else the gate may be blind to what the stated covariances overstate
-            if self.config.clean_odds and self.calibrated and self.variance_factor < 1.0:
+            # counted only once σ0² has settled below 1: else the gate may be blind to what the stated covariances
+            # overstate
+            if self.config.clean_odds and self.settled and self.variance_factor < 1.0:
                 self._count_first_gate(d2 > self.strict_gate)
             ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
             entry.gated = (self._paths.version, d2, ratio)
@@ -400,7 +402,7 @@ class ConsistencyVerifier(Verifier):
 
     @property
     def clean(self) -> bool:
-        """The stream is clean: of the last ``contamination_window`` new candidates (once σ0² is calibrated, and
+        """The stream is clean: of the last ``contamination_window`` new candidates (once σ0² has settled below 1, and
         ``contamination_min`` of them at least), those that failed the strict gate number at most ``clean_odds``
         per candidate that passed it, at ``clean_confidence``: false candidates need not arrive evenly (a random
         pair's later pose, where it is inserted, falls late more often than early)."""

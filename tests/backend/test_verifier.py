@@ -670,7 +670,17 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
 
     graph = catalogue.load_graph("intel")
     batches, _ = outliers.labelled_stream(graph, "random", 0.1, 1)
-    clean = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25)))
+    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
+    counted_unsettled = []
+    count = verifier._count_first_gate
+
+    def record(failed: bool) -> None:  # σ0² from fewer closures may be blind (garage random 500 %)
+        counted_unsettled.append(not verifier.settled)
+        count(failed)
+
+    verifier._count_first_gate = record
+    clean = _run(batches, verifier)
+    assert len(counted_unsettled) >= 200 and not any(counted_unsettled)
     assert clean.verifier.clean and clean.verifier.gate == pytest.approx(63.2, abs=0.05)
     assert any("χ²(6, 0.99999999999)=63.2" in d.reason for d in clean.decisions if d.status == "accepted")
     strict = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0)))
