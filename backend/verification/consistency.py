@@ -124,8 +124,9 @@ class ConsistencyConfig(BaseModel):
                               "recall 0.9998 -> 1.0, ATE 3.3 -> 0.3 mm; no row of intel, manhattan, sphere2500 or "
                               "garage accepts a false closure it did not at 0, and rows with more false candidates "
                               "never read clean (intel random 100 %: 765 of 1,433 first gates failed). Off by "
-                              "default: w10000 random 10 % reads recall 1.0 -> 0.9939 and ATE 1.3 -> 70.8 mm (clean "
-                              "from its 91st decide to its 4,597th, then flipping 4 times by its 5,756th).")
+                              "default: w10000 random 10 % reads recall 1.0 -> 0.9939 and ATE 1.3 -> 70.8 mm: clean "
+                              "from its 91st decide, it let 41 weakly gated false closures in by cliques under the "
+                              "clean pairwise test before refuting them, and retracted 2,033 closures (0 at 0).")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
