@@ -45,6 +45,7 @@ from report import markdown_table  # beside this script (benchmarks/ is not a pa
 from backend import catalogue
 from backend.io.graphs import Edge, PoseGraph
 from backend.replay import batch_lm, dataset_graph
+from backend.verification.consistency import between_jacobians
 
 #: Recall targets of the oracle table: the verifier's bar (0.90, 0.95) and the tail beyond it.
 RECALLS = (0.90, 0.95, 0.99, 0.999, 1.0)
@@ -98,10 +99,8 @@ def between_error(T_w_i: gtsam.Pose3, T_w_j: gtsam.Pose3, T_i_j: gtsam.Pose3) ->
     ``[∂e/∂X_i, ∂e/∂X_j]`` for right perturbations ``X ← X·Exp(δ)``: with ``h = T_w_i⁻¹ T_w_j``, ``∂h/∂X_i =
     -Ad(h⁻¹)`` and ``∂h/∂X_j = I``, times ``J_r⁻¹(e)`` (the derivative of Log, the identity at ``e = 0``), exactly
     as GTSAM linearises the factor, so large false residuals are weighed as the factor itself would weigh them."""
-    h = T_w_i.between(T_w_j)
-    residual = T_i_j.between(h)
-    Jinv = gtsam.Pose3.LogmapDerivative(residual)
-    return gtsam.Pose3.Logmap(residual), Jinv @ np.hstack([-h.inverse().AdjointMap(), np.eye(6)])
+    e, H_i, H_j = between_jacobians(T_w_i, T_w_j, T_i_j)
+    return e, np.hstack([H_i, H_j])
 
 
 def _linearised(post: Posterior, closures: Sequence[Edge | FalseClosure]
