@@ -60,8 +60,10 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s
    (intel: 3 of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a
    stream with as many false candidates as true ones cost a clean stream its true tails. While few new candidates
-   fail their first gate at the strict quantile, every test taken at the gate quantile (the pairwise test too) or
+   fail their first gate at the strict quantile, every test taken at the gate quantile (but the pairwise test) or
    at the retraction quantile (but the optional batch test's) is taken at the clean quantiles instead. The
+   pairwise test stays strict because weakly gated candidates rest on it alone: under the clean quantile, false
+   ones joined cliques on w10000 random 10 % (41 accepted for a while, 2,033 retractions, ATE 1.3 -> 70.8 mm). The
    failures are counted at the strict gate whichever quantiles are in force, so a clean stream does not read
    cleaner for being judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the
    gate may be blind to what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it
@@ -109,7 +111,7 @@ class ConsistencyConfig(BaseModel):
     retract_probability: float = Field(default=0.999999, gt=0, lt=1,
                                        description="Whitened residual of an accepted closure that retracts it.")
     clean_gate_probability: float = Field(default=1 - 1e-11, gt=0, lt=1, description="Every test taken at "
-                                          "``gate_probability`` (the pairwise test too), while the stream is clean: "
+                                          "``gate_probability`` but the pairwise test, while the stream is clean: "
                                           "χ²(6)=63.2, the d²/σ0² intel's largest true innovation reads at the end "
                                           "of random 10 % (seed 1).")
     clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
@@ -119,14 +121,11 @@ class ConsistencyConfig(BaseModel):
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
                               "that passed it, among the last ``contamination_window``; 0 (default): never. "
                               "Measured at 0.25 (seed 1, against 0): every intel 10 % row accepts all 785 true "
-                              "closures (ATE 5.2 -> 0.11 mm, the outlier-free 0.11); manhattan 10 % rows read recall "
-                              "0.960-0.967 -> 0.975-0.978, ATE 0.854-0.859 -> 0.798-0.818 m; garage random 50 % "
-                              "recall 0.9998 -> 1.0, ATE 3.3 -> 0.3 mm; no row of intel, manhattan, sphere2500 or "
-                              "garage accepts a false closure it did not at 0, and rows with more false candidates "
-                              "never read clean (intel random 100 %: 765 of 1,433 first gates failed). Off by "
-                              "default: w10000 random 10 % reads recall 1.0 -> 0.9939 and ATE 1.3 -> 70.8 mm: clean "
-                              "from its 91st decide, it let 41 weakly gated false closures in by cliques under the "
-                              "clean pairwise test before refuting them, and retracted 2,033 closures (0 at 0).")
+                              "closures (ATE 5.2 -> 0.11 mm, the outlier-free 0.11); garage random 50 % recall "
+                              "0.9998 -> 1.0, ATE 3.3 -> 0.3 mm; w10000 random 10 % and garage random 1000 decide "
+                              "as well as at 0 (ATE 1.3 and 0.3 mm); manhattan random and local 10 % read ATE "
+                              "0.859 -> 0.849 and 0.854 -> 0.863 m. "
+                              "Off by default until the whole benchmark is measured with it.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -697,9 +696,9 @@ class ConsistencyVerifier(Verifier):
         return [c for c in changes if c is not None]
 
     def _pair_ok(self, i: int, j: int) -> bool:
-        """The cached PCM test of a pair, in either order, passes today's gate (untested: it does not)."""
+        """The cached PCM test of a pair, in either order, passed (untested: it does not)."""
         d2 = self._pairs.get((i, j), self._pairs.get((j, i)))
-        return d2 is not None and d2 <= self.gate
+        return d2 is not None and d2 <= self.strict_gate
 
     def _beaten(self, entry: _Entry) -> int:
         """How many of the closures that won over ``entry`` in its batch are still accepted: a strong gate does not
@@ -1116,7 +1115,7 @@ class ConsistencyVerifier(Verifier):
         if view is not None and view is not self._view:
             self._begin(view)
         d2 = float(self._pairs_d2([(i, j)])[0])
-        return d2 <= self.gate, d2
+        return d2 <= self.strict_gate, d2
 
     def _pairs_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
         """PCM's test, for many pairs at once: the cycle z_i · T̂(b_i→b_j) · z_j⁻¹ · T̂(a_j→a_i) closes within
@@ -1152,14 +1151,13 @@ class ConsistencyVerifier(Verifier):
         # tested again after a refutation or a solve, random 500 % held (0, 0.982) but local 500 % ran past 40 min.
         if missing:
             for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
-                # d² where the gate may change (a clean stream), else the verdict in two shared floats: the cache
-                # holds millions of pairs on garage 500 %
-                self._pairs[(i.index, j.index)] = float(d2) if self.config.clean_odds else (
-                    0.0 if d2 <= self.gate else math.inf)
+                # the verdict in two shared floats (the pairwise test is always strict): the cache holds millions
+                # of pairs on garage 500 %
+                self._pairs[(i.index, j.index)] = 0.0 if d2 <= self.strict_gate else math.inf
         adj: list[set[int]] = [set() for _ in range(n)]
         for p in range(n):
             for q in range(p + 1, n):
-                if self._pairs[(cands[p].index, cands[q].index)] <= self.gate:
+                if self._pairs[(cands[p].index, cands[q].index)] <= self.strict_gate:
                     adj[p].add(q)
                     adj[q].add(p)
         best: list[int] = []

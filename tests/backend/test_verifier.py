@@ -9,6 +9,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from backend.conventions import PoseKey
 from backend.io.graphs import Edge, PoseGraph
@@ -722,8 +723,20 @@ def test_a_checkpoint_of_pair_verdicts_restores_them_as_they_were():
     verifier.restore_state(state)
     assert verifier._pair_ok(2, 1) and not verifier._pair_ok(3, 4) and verifier._pair_ok(5, 6)
     assert not verifier._pair_ok(7, 8)
-    verifier.gate = 10.0
+    verifier.strict_gate = 10.0
     assert not verifier._pair_ok(5, 6)
+
+
+def test_the_pairwise_test_stays_strict_while_the_stream_is_clean():
+    """Weakly gated candidates rest on the pairwise test alone: w10000 random 10 % (seed 1) let 41 false ones into
+    cliques under the clean quantile, and lost ATE 1.3 -> 70.8 mm (measured)."""
+    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
+    verifier.gate = float(chi2.ppf(verifier.config.clean_gate_probability, 6))  # what a clean stream gates at
+    state = verifier.export_state()
+    state["_pairs"] = {(1, 2): 40.0, (3, 4): 20.0}
+    verifier.restore_state(state)
+    assert verifier.gate > 40.0 > verifier.strict_gate > 20.0
+    assert not verifier._pair_ok(1, 2) and verifier._pair_ok(3, 4)
 
 
 def test_closures_that_lean_on_a_group_through_its_dependents_are_hidden_when_it_is_judged_again():
