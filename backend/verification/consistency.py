@@ -298,7 +298,8 @@ class ConsistencyVerifier(Verifier):
         self._reviews = 0
         self._marginals: dict[int, np.ndarray] = {}
         self._poses: dict[int, gtsam.Pose3] = {}
-        self._pairs: dict[tuple[int, int], float] = {}  # PCM d² of a pair, tested against today's gate
+        # PCM verdict of a pair, 0 or inf (older checkpoints: its d²), tested at the strict gate
+        self._pairs: dict[tuple[int, int], float] = {}
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._status_changes = 0
