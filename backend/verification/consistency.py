@@ -29,11 +29,16 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 6. Calibration: every χ² test but the pairwise one is taken over σ0², the variance factor of the stated
    covariances, estimated from the innovations of accepted closures (``calibration_quantile``; clipped to
    ``[min_variance_factor, 1]``): intel's stated covariances are ~50x too large, so uncalibrated gates pass
-   false closures its data rules out. Before the first loop closes there is nothing to calibrate with. σ0² rises
+   false closures its data rules out. The quantile is taken over the lowest cluster of innovations, below the first
+   gap of ``calibration_gap`` (``calibration_climb``): a quantile over all of them breaks down once false closures
+   make up its tail, and on garage local 500 % the first 26 closures accepted were false. When an estimate of σ0²
+   falls by more than that gap below the last one (not its first estimate), every accepted closure is fit-checked
+   at the next review and what was rejected meanwhile is judged again: what the old σ0² let in bends the estimate
+   candidates are gated against. Before the first loop closes there is nothing to calibrate with. σ0² rises
    as closures arrive, so a candidate the gate rejected is judged again (at a full check) once its d² over the
-   risen σ0² would pass. While provisional groups stand, an innovation is measured against the measurements
-   without them: a false group bends the estimate, and true closures measured on it would loosen σ0² until more
-   false groups pass.
+   risen σ0² would pass. While provisional groups stand, an innovation is measured against the
+   measurements without them: a false group bends the estimate, and true closures measured on it would loosen σ0²
+   until more false groups pass.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
@@ -196,6 +201,15 @@ class ConsistencyConfig(BaseModel):
                                            "local-group 50 %: against the estimate σ0² read 0.24 at pose 700 (it "
                                            "is 1e-3) and 72 false closures stood; without the groups, 0.")
     calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
+    calibration_climb: bool = Field(default=True, description="σ0² is the quantile of the lowest cluster of the "
+                                    "window's innovations (:meth:`ConsistencyVerifier._climb`), not of the whole "
+                                    "window: a quantile breaks down once false closures make up its tail. Measured "
+                                    "(seed 1) on garage local 500 %: 326 -> 0 false closures, recall 0.850 -> 0.995, "
+                                    "ATE 56 m -> 7.4 mm, stream 116x -> 18x the plain one.")
+    calibration_gap: float = Field(default=10.0, gt=1, description="Ratio between two sorted units in a row that ends "
+                                   "the lowest cluster (``calibration_climb``): garage's true and false closures "
+                                   "lie 40x or more apart; manhattan's heavy tail (q0.99/q0.5 21, χ²'s 4.8) has no "
+                                   "such gap (local 500 % decides as without the climb).")
     settled_min_samples: int = Field(default=100, ge=1, description="Accepted closures σ0² must rest on to be "
                                      "settled. Groups confirmed before are judged once more when it is: measured "
                                      "on sphere2500 local-group 100 %, two false groups were confirmed while σ0² "
@@ -330,6 +344,7 @@ class ConsistencyVerifier(Verifier):
         self._resolve: str | None = None  # what resolve_reason returns once
         self._restack = False  # restack every pose at the next review (the session may have solved again)
         self._asked_at: int | None = None  # review of the last request
+        self._collapsed = False  # σ0² fell by more than calibration_gap: fit-check every closure at the next review
         self.variance_factor = 1.0
 
     # ------------------------------------------------------------------------------------- interface
@@ -345,7 +360,7 @@ class ConsistencyVerifier(Verifier):
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
                               "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(),
                               "_regated_threshold": None, "_first_gates": [], "_gate_p": self._strict[0],
-                              "_retract_p": self._strict[1],
+                              "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
                               "_group_by_edge": ((), {})})
         self._failed_first = sum(self._first_gates)
@@ -433,7 +448,8 @@ class ConsistencyVerifier(Verifier):
         self._reviews += 1
         self._begin(view)
         changes: list[Decision] = []
-        full = self._reviews % self.config.full_check_every == 0
+        collapsed, self._collapsed = self._collapsed, False
+        full = self._reviews % self.config.full_check_every == 0 or collapsed
         strain = self.config.resolve_strained and self._retractions != self._strain_at and (
             full or self._strain_next) and (
             self._asked_at is None or self._reviews - self._asked_at >= self.config.resolve_every)
@@ -460,6 +476,8 @@ class ConsistencyVerifier(Verifier):
         if full:
             changes += self._readmit()
             self._regate_rejected()
+            if collapsed:  # rejected since σ0² fell, against the estimate this check straightens
+                self._requeue_rejected(self._reviews - 1)
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
         return [d for d in changes if last[d.candidate.index] is d]
 
@@ -562,7 +580,31 @@ class ConsistencyVerifier(Verifier):
         q = self.config.calibration_quantile
         self._units.append(raw / _chi2_quantile(q, entry.dof))
         if len(self._units) >= self.config.calibration_min_samples:
-            self.variance_factor = float(np.clip(self._window_quantile(q), self.config.min_variance_factor, 1.0))
+            before = self.variance_factor if len(self._units) > self.config.calibration_min_samples else None
+            self.variance_factor = float(np.clip(self._climb() if self.config.calibration_climb else
+                                                 self._window_quantile(q), self.config.min_variance_factor, 1.0))
+            # what the old σ0² let in bends the estimate the next candidates meet: test every closure at the next
+            # review, and judge what was rejected meanwhile again. Not at σ0²'s first estimate: measured on
+            # manhattan (1 -> 0.09 there), recall 0.960-0.967 -> 0.953-0.959
+            self._collapsed |= before is not None and self.variance_factor * self.config.calibration_gap < before
+
+    def _climb(self) -> float:
+        """σ0² from the lowest cluster of units: the window's smallest units up to the first gap of
+        ``calibration_gap`` between two in a row, above the ``calibration_min_samples`` smallest (no gap: the
+        whole window). Measured on garage local 500 % (seed 1): the first 26 closures accepted were false, at σ0²=1
+        (stated covariances 1,000x too large), and false closures stayed more than 10 % of those accepted, so the
+        window's 0.9 quantile read 1.0 to the end (326 false closures stood); true closures' units lie 40x or more
+        below false ones' there."""
+        q = self.config.calibration_quantile
+        self._window_quantile(q)  # keeps the sorted window current
+        window = self._sorted_window[1]  # type: ignore[index]
+        m = self.config.calibration_min_samples
+        if len(window) > m:
+            units = np.asarray(window[m - 1:])
+            gaps = np.flatnonzero(units[1:] > self.config.calibration_gap * units[:-1])
+            if gaps.size:
+                return linear_quantile(window[:m + int(gaps[0])], q)
+        return linear_quantile(window, q)
 
     def _window_quantile(self, q: float) -> float:
         """``np.quantile`` (linear) of the last ``calibration_window`` units, on a copy of the window kept sorted as

@@ -458,6 +458,57 @@ def test_variance_factor_window_quantile_is_numpys():
             assert verifier._window_quantile(q) == np.quantile(verifier._units[-7:], q)
 
 
+def test_variance_factor_is_the_quantile_of_the_lowest_cluster_of_innovations():
+    """σ0² is the quantile of the lowest cluster of units (below the first 10x gap between two in a row, above the
+    20 smallest): on a χ²(6) sample it is the window's quantile; with false closures above 10 % of the window (a 0.9
+    quantile's breakdown point) it is the true closures' quantile, not theirs."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(7)
+    q9 = chi2.ppf(0.9, 6)
+    verifier = ConsistencyVerifier()
+    verifier._units = list(0.01 * rng.chisquare(6, size=500) / q9)
+    assert verifier._climb() == verifier._window_quantile(0.9)  # no 10x gap in χ²'s tail
+    true_units = 1e-3 * rng.chisquare(6, size=100) / q9
+    false_units = rng.uniform(0.1, 2.6, size=60)  # d² within the stated gate, 100-2,600x a true closure's
+    verifier = ConsistencyVerifier()
+    verifier._units = list(rng.permutation(np.concatenate([true_units, false_units])))
+    assert verifier._climb() == pytest.approx(np.quantile(true_units, 0.9), rel=1e-12)
+    assert verifier._window_quantile(0.9) > 0.1
+    # a cluster at the bottom holds 20 units at least (``calibration_min_samples``)
+    verifier._units = list(false_units[:25]) + list(true_units[:20])
+    assert verifier._climb() == pytest.approx(np.quantile(true_units[:20], 0.9), rel=1e-12)
+    verifier._units = list(false_units[:25]) + list(true_units[:19])
+    assert verifier._climb() == verifier._window_quantile(0.9) > 0.1
+
+
+def test_false_closures_accepted_before_the_first_true_one_do_not_calibrate_the_gate():
+    """Odometry 10x more precise than stated (σ0² 0.01); 10 false closures 5 poses long, each 0.3 m and 0.03 rad
+    off (alternately left and right), arrive before the first loop closes and pass the stated gate. They are a
+    fifth of the accepted closures, above a 0.9 quantile's breakdown point, so the window's quantile keeps σ0² at 1
+    and every one stands (measured); σ0² from the lowest cluster is the true closures' and retracts them all (as on
+    garage local 500 %, where the first 26 closures accepted were false). σ0² falls 100x or more at once, so every
+    closure is tested at the next review and what was rejected meanwhile is judged again: waiting for the next full
+    check, true closures met the estimate the false ones bent and 14 of 40 stayed out (measured)."""
+    g = _graph(n=80, noise_scale=0.1)
+    truth = _truth(80)
+    extra = {}
+    for n, k in enumerate(range(8, 38, 3)):
+        side = 1 if n % 2 == 0 else -1
+        offset = gtsam.Pose3(gtsam.Rot3.Rz(0.03 * side), np.array([0.0, 0.3 * side, 0.0]))
+        extra[k] = [_closure(k - 5, k, truth[k - 5].between(truth[k]).compose(offset), f"false-{k}")]
+    batches = _with_extra(g, extra)
+    config = dict(calibration_min_samples=10, full_check_every=10)
+    plain = _run(batches, ConsistencyVerifier(ConsistencyConfig(calibration_climb=False, **config)))
+    assert plain.verifier.variance_factor == 1.0
+    assert [v for k, v in _status(plain).items() if k.startswith("false-")] == ["accepted"] * 10
+    climbed = _run(batches, ConsistencyVerifier(ConsistencyConfig(**config)))
+    assert climbed.verifier.variance_factor < 0.02
+    status = _status(climbed)
+    assert [v for k, v in status.items() if k.startswith("false-")] == ["retracted"] * 10
+    assert sum(v == "accepted" for k, v in status.items() if k.startswith("true-")) >= 38
+
+
 def test_same_stream_same_decisions():
     g = _graph()
     batches, _ = outliers.labelled_stream(g, "random", 0.5, 3)
