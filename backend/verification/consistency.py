@@ -36,9 +36,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    at the next review and what was rejected meanwhile is judged again: what the old σ0² let in bends the estimate
    candidates are gated against. Before the first loop closes there is nothing to calibrate with. σ0² rises
    as closures arrive, so a candidate the gate rejected is judged again (at a full check) once its d² over the
-   risen σ0² would pass. While provisional groups stand, an innovation is measured against the
-   measurements without them: a false group bends the estimate, and true closures measured on it would loosen σ0²
-   until more false groups pass.
+   risen σ0² would pass. While provisional groups stand, an innovation is measured against the measurements
+   without them: a false group bends the estimate, and true closures measured on it would loosen σ0² until more
+   false groups pass.
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
@@ -596,7 +596,7 @@ class ConsistencyVerifier(Verifier):
         window's 0.9 quantile read 1.0 to the end (326 false closures stood); true closures' units lie 40x or more
         below false ones' there."""
         q = self.config.calibration_quantile
-        self._window_quantile(q)  # keeps the sorted window current
+        whole = self._window_quantile(q)  # and the window, sorted
         window = self._sorted_window[1]  # type: ignore[index]
         m = self.config.calibration_min_samples
         if len(window) > m:
@@ -604,7 +604,7 @@ class ConsistencyVerifier(Verifier):
             gaps = np.flatnonzero(units[1:] > self.config.calibration_gap * units[:-1])
             if gaps.size:
                 return linear_quantile(window[:m + int(gaps[0])], q)
-        return linear_quantile(window, q)
+        return whole
 
     def _window_quantile(self, q: float) -> float:
         """``np.quantile`` (linear) of the last ``calibration_window`` units, on a copy of the window kept sorted as
