@@ -62,17 +62,21 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
    offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
-10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s
-   (intel: 3 of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a
-   stream with as many false candidates as true ones cost a clean stream its true tails. While few new candidates
-   fail their first gate at the strict quantile, every test taken at the gate quantile (but the pairwise test) or
-   at the retraction quantile (but the optional batch test's) is taken at the clean quantiles instead. The
-   pairwise test stays strict because weakly gated candidates rest on it alone: under the clean quantile, false
-   ones joined cliques on w10000 random 10 % (41 accepted for a while, 2,033 retractions, ATE 1.3 -> 70.8 mm). The
-   failures are counted at the strict gate whichever quantiles are in force, so a clean stream does not read
-   cleaner for being judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the
-   gate may be blind to what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it
-   settled, 1,000x above where it settles, and the strict gate passed nearly every false candidate).
+10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s (intel: 3
+   of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a stream with as
+   many false candidates as true ones cost a clean stream its true tails. While few new candidates fail their first
+   gate at the strict quantile, every test taken at the gate quantile (but the pairwise test) or at the retraction
+   quantile (but the optional batch test's) is taken at the clean quantiles instead. The pairwise test stays strict
+   because weakly gated candidates rest on it alone: under the clean quantile, false ones joined cliques on w10000
+   random 10 % (41 accepted for a while, 2,033 retractions, ATE 1.3 -> 70.8 mm). Nor does it add the odometry along
+   its legs, which it neglects: measured with the chain's path bound added while the stream is clean, manhattan's
+   10 % rows gained recall (0.960-0.967 -> 0.977-0.980; 0.982-0.986 and ATE 0.84-0.86 -> 0.75 m with what it had
+   refused for want of a consistent set judged again), but with both sphere2500 random 1000 let 8 false closures
+   into cliques for a while and lost 31 true ones (recall 1.0 -> 0.987, ATE 0.203 -> 0.214 m). The failures are
+   counted at the strict gate whichever quantiles are in force, so a clean stream does not read cleaner for being
+   judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the gate may be blind to
+   what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it settled, 1,000x above
+   where it settles, and the strict gate passed nearly every false candidate).
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -125,12 +129,14 @@ class ConsistencyConfig(BaseModel):
     clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
                               "that passed it, among the last ``contamination_window``; 0 (default): never. "
-                              "Measured at 0.25 (seed 1, against 0): every intel 10 % row accepts all 785 true "
-                              "closures (ATE 5.2 -> 0.11 mm, the outlier-free 0.11); garage random 50 % recall "
-                              "0.9998 -> 1.0, ATE 3.3 -> 0.3 mm; w10000 random 10 % and garage random 1000 decide "
-                              "as well as at 0 (ATE 1.3 and 0.3 mm); manhattan random and local 10 % read ATE "
-                              "0.859 -> 0.849 and 0.854 -> 0.863 m. "
-                              "Off by default until the whole benchmark is measured with it.")
+                              "Measured over the verifier benchmark's 72 rows (seed 1), 0.25 against 0: every "
+                              "intel 10 % row accepts all 785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free "
+                              "0.1) and meets every bar; garage random 50 % recall 0.9998 -> 1.0, ATE 3.3 -> 0.3 mm. "
+                              "Off by default: w10000 local-group 100 % accepted 158 false closures against 149 "
+                              "(its false groups pass their first gate, so a stream half false reads clean), "
+                              "w10000 random 50 % recall 0.9994 -> 0.9979 (ATE 3.1 -> 3.7 mm), and manhattan's "
+                              "10 % rows streamed 2-3x longer (its closures' tails join the graph) for ATE "
+                              "0.84-0.86 m either way.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
