@@ -135,8 +135,8 @@ class ConsistencyConfig(BaseModel):
                               "Off by default: w10000 local-group 100 % accepted 158 false closures against 149 "
                               "(its false groups pass their first gate, so a stream half false reads clean), "
                               "w10000 random 50 % recall 0.9994 -> 0.9979 (ATE 3.1 -> 3.7 mm), and manhattan's "
-                              "10 % rows streamed 1.3-1.9x longer side by side (its closures' tails join the graph) "
-                              "for ATE 0.84-0.86 m either way.")
+                              "10 % rows streamed 1.3-1.9x longer side by side (iSAM2's updates cost 3x as much; "
+                              "why, not established) for ATE 0.84-0.86 m either way.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")

@@ -462,8 +462,6 @@ def test_variance_factor_is_the_quantile_of_the_lowest_cluster_of_innovations():
     """σ0² is the quantile of the lowest cluster of units (below the first 10x gap between two in a row, above the
     20 smallest): on a χ²(6) sample it is the window's quantile; with false closures above 10 % of the window (a 0.9
     quantile's breakdown point) it is the true closures' quantile, not theirs."""
-    from scipy.stats import chi2
-
     rng = np.random.default_rng(7)
     q9 = chi2.ppf(0.9, 6)
     verifier = ConsistencyVerifier()
