@@ -89,6 +89,12 @@ class SessionConfig(BaseModel):
         default=0, ge=0, description="A second Cholesky failure within this many batches switches to QR until "
         "the next checkpoint. Off by default: on w10000 re-seeding with LM on Cholesky at each of 9 failures "
         "streamed all 10,000 poses in 173 s, while QR after the second failure had not finished in 2,050 s.")
+    cholesky_retry: int = Field(
+        default=100, ge=0, description="A session that fell back to QR because Cholesky could not seed it re-seeds "
+        "on Cholesky at its estimate after this many batches (twice as many each time Cholesky fails again within "
+        "the last wait); 0: QR until its next checkpoint. Measured on manhattan random 10 % with the verifier's "
+        "clean streams (seed 1): a Cholesky seed failed at batch 2,125, and iSAM2 on QR to the end of the stream "
+        "took 24 s of updates against 10 s without the failure.")
     relinearize_threshold: float = Field(default=0.1, gt=0)
     relinearize_skip: int = Field(default=10, ge=1)
     settle_min_created: int = Field(
@@ -196,6 +202,8 @@ class Session:
         self._key_memo: dict[str, tuple[PoseKey, int]] = {}
         self._last_failure_batch = -(1 << 62)
         self._qr_until_checkpoint = False
+        self._cholesky_retry: tuple[int, int] | None = None  # (batch, wait): when a session on QR tries Cholesky
+        self._cholesky_back: tuple[int, int] | None = None  # (batch, wait) of its last return to Cholesky
         self._arrays: tuple[int, dict] | None = None
         self._estimate: gtsam.Values | None = None
         self._error_cache: tuple[gtsam.Values, float] | None = None  # (the estimate it was computed on, error)
@@ -249,6 +257,7 @@ class Session:
         self._settle(len(plan.created))
         latest = self._refresh_latest(plan.touched_robots)
         self._after_update()
+        self._retry_cholesky()
         return BatchResult(batch, plan.results(), latest, plan.created, time.perf_counter() - start)
 
     def retract(self, factor_id: str) -> FactorResult:
@@ -678,6 +687,35 @@ class Session:
         if self._factorization == "CHOLESKY" and self._batches - self._last_failure_batch <= self.config.qr_window:
             self._qr_until_checkpoint = self.config.qr_fallback
         self._last_failure_batch = self._batches
+
+    def _retry_cholesky(self) -> None:
+        """A session on QR only because Cholesky could not seed it (not the configured factorisation, nor kept on
+        QR by repeated failures) re-seeds on Cholesky at its estimate after ``cholesky_retry`` batches: a failure
+        is local to the linearisation point, and QR eliminates about 2x slower for as long as it stays. If
+        Cholesky fails again, at the seed or within the last wait, the next wait is twice as long."""
+        wait = self.config.cholesky_retry
+        if not wait or self._factorization == self.config.factorization or self._qr_until_checkpoint:
+            self._cholesky_retry = None
+            return
+        if self._cholesky_retry is None:  # a new spell on QR
+            back = self._cholesky_back
+            if back is not None and self._batches - back[0] <= back[1]:
+                wait = 2 * back[1]
+            self._cholesky_retry = (self._batches + wait, wait)
+            return
+        at, wait = self._cholesky_retry
+        if self._batches < at:
+            return
+        records, values = self._active_records(), gtsam.Values(self.estimate())
+        try:
+            self._reseed(records, values)
+        except RuntimeError as exc:  # neither factorisation seeds there: the state before, from the checkpoint
+            log.warning("session %s: re-seeding on Cholesky failed (%s)", self.name, " ".join(str(exc).split())[:160])
+            self._rebuild()
+        if self._factorization == self.config.factorization:
+            self._cholesky_back, self._cholesky_retry = (self._batches, wait), None
+        else:
+            self._cholesky_retry = (self._batches + 2 * wait, 2 * wait)
 
     def _preferred_factorization(self) -> str:
         return "QR" if self._qr_until_checkpoint else self.config.factorization

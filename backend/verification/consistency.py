@@ -62,17 +62,22 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
    offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
-10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s (intel: 3
+10. Clean streams (``clean_odds``): real closures' innovations have heavier tails than χ²'s (intel: 3
    of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a stream with as
    many false candidates as true ones cost a clean stream its true tails. While few new candidates fail their first
-   gate at the strict quantile, every test taken at the gate quantile (but the pairwise test) or at the retraction
-   quantile (but the optional batch test's) is taken at the clean quantiles instead. The pairwise test stays strict
-   because weakly gated candidates rest on it alone: under the clean quantile, false ones joined cliques on w10000
-   random 10 % (41 accepted for a while, 2,033 retractions, ATE 1.3 -> 70.8 mm). Nor does it add the odometry along
-   its legs, which it neglects: measured with the chain's path bound added while the stream is clean, manhattan's
-   10 % rows gained recall (0.960-0.967 -> 0.977-0.980; 0.982-0.986 and ATE 0.84-0.86 -> 0.75 m with what it had
-   refused for want of a consistent set judged again), but with both sphere2500 random 1000 let 8 false closures
-   into cliques for a while and lost 31 true ones (recall 1.0 -> 0.987, ATE 0.203 -> 0.214 m). The failures are
+   gate at the strict quantile, the tests that judge a closure on its own evidence (a strong gate, the fit check,
+   re-admission, a group member's own fit) are taken at the clean quantiles. The tests that mutual support decides
+   stay strict (:meth:`ConsistencyVerifier._gate_of`): a weak gate, and the judging again of what a weak gate
+   rejected; a group's judgement against the measurements without the groups, and a candidate's conflict with one;
+   the pairwise test. False groups pass their first gates behind weak gates, where the contamination measure cannot
+   see them: with those tests clean too, w10000 local-group 100 % accepted 158 false closures against 149 (11 false
+   candidates weak gates had rejected, judged again at the clean gate, joined a clique of 45), and under the clean
+   pairwise quantile false ones joined cliques on w10000 random 10 % (41 accepted for a while, 2,033 retractions,
+   ATE 1.3 -> 70.8 mm). Nor does the pairwise test add the odometry along its legs, which it neglects: measured
+   with the chain's path bound added while the stream is clean, manhattan's 10 % rows gained recall (0.960-0.967
+   -> 0.977-0.980; 0.982-0.986 and ATE 0.84-0.86 -> 0.75 m with what it had refused for want of a consistent set
+   judged again), but with both sphere2500 random 1000 let 8 false closures into cliques for a while and lost 31
+   true ones (recall 1.0 -> 0.987, ATE 0.203 -> 0.214 m). The failures are
    counted at the strict gate whichever quantiles are in force, so a clean stream does not read cleaner for being
    judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the gate may be blind to
    what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it settled, 1,000x above
@@ -126,17 +131,13 @@ class ConsistencyConfig(BaseModel):
     clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
                                              "``retract_probability`` but the batch test's, while the stream is clean "
                                              "(χ²(6)=73.3).")
-    clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
+    clean_odds: float = Field(default=0.25, ge=0, description="The stream is clean while the candidates that failed "
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
-                              "that passed it, among the last ``contamination_window``; 0 (default): never. "
-                              "Measured over the verifier benchmark's 72 rows (seed 1), 0.25 against 0: every "
-                              "intel 10 % row accepts all 785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free "
-                              "0.1) and meets every bar; garage random 50 % recall 0.9998 -> 1.0, ATE 3.3 -> 0.3 mm. "
-                              "Off by default: w10000 local-group 100 % accepted 158 false closures against 149 "
-                              "(its false groups pass their first gate, so a stream half false reads clean), "
-                              "w10000 random 50 % recall 0.9994 -> 0.9979 (ATE 3.1 -> 3.7 mm), and manhattan's "
-                              "10 % rows streamed 1.3-1.9x longer side by side (iSAM2's updates cost 3x as much; "
-                              "why, not established) for ATE 0.84-0.86 m either way.")
+                              "that passed it, among the last ``contamination_window``; 0: never. Measured over the "
+                              "verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts all 785 "
+                              "true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1); w10000 local-group 100 % "
+                              "decides as without it (149 false closures), which it did not while weak gates and "
+                              "group judgements were clean too (158: :meth:`ConsistencyVerifier._gate_of`).")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -278,6 +279,7 @@ class _Entry:
     leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
     refined: bool = False  # its weak gate re-taken with the exact joint marginal (refine_weak)
     rivals: tuple[int, ...] = ()  # the closures of its batch that won over it (pairwise inconsistent)
+    weak: bool = False  # its latest gate rejection was behind a weak gate: judged again at the strict quantile
 
     @cached_property
     def Z(self) -> np.ndarray:
@@ -387,19 +389,22 @@ class ConsistencyVerifier(Verifier):
             if self.config.clean_odds and self.settled and self.variance_factor < 1.0:
                 self._count_first_gate(d2 > self.strict_gate)
             ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
+            gate = self._gate_of(ratio)
             entry.gated = (self._paths.version, d2, ratio)
             conflict = self._conflict_d2(entry, d2)
             if conflict is not None:
                 entry.gated = (self._paths.version, conflict, max(ratio, self.config.weak_gate_ratio * 2))
                 self._pending.append(c.index)
                 self._set(entry, Status.PENDING, self._conflict_reason(c, d2, conflict))
-            elif d2 > self.gate:
-                self._reject(entry, d2)
+            elif d2 > gate[0]:
+                if math.isinf(ratio) and entry.raw_d2 <= self.gate:  # σ0² could turn it: its gate's power counts
+                    ratio = self._ratio(entry, S)
+                self._reject(entry, d2, ratio)
             elif ratio <= self.config.weak_gate_ratio:
                 strong.append((c.index, d2, ratio))
             else:
                 self._pending.append(c.index)
-                self._set(entry, Status.PENDING, f"{_who(c)}: {self._d2_text(d2)} ≤ {self.gate:.1f} but a weak "
+                self._set(entry, Status.PENDING, f"{_who(c)}: {self._d2_text(d2)} ≤ {gate[0]:.1f} but a weak "
                           f"gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
                           f"waiting for a consistent set of {self.config.min_support}")
         if strong:
@@ -646,32 +651,45 @@ class ConsistencyVerifier(Verifier):
         """A calibrated d² as the reasons quote it: with σ0² once it differs from 1."""
         return f"d²={d2:.1f}" if self.variance_factor == 1.0 else f"d²/σ0²={d2:.1f} (σ0²={self.variance_factor:.3g})"
 
-    def _reject_reason(self, c: Candidate, d2: float) -> str:
-        return (f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {self._gate_p:.12g})={self.gate:.1f} against "
-                "the current estimate")
+    def _gate_of(self, ratio: float) -> tuple[float, float]:
+        """``(χ²(6) quantile, its probability)`` a candidate with this gate power is gated at. A weak gate stays
+        at the strict quantile in a clean stream: mutual support decides such a candidate, and false groups pass
+        their first gates behind weak gates, where the stream's contamination measure cannot see them."""
+        if ratio > self.config.weak_gate_ratio:
+            return self.strict_gate, self.config.gate_probability
+        return self.gate, self._gate_p
 
-    def _reject(self, entry: _Entry, d2: float) -> Decision | None:
-        """Reject a candidate the gate refuses; it is judged again if σ0² rises until its d² would pass
-        (:meth:`_regate_rejected`)."""
-        decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2))
+    def _reject_reason(self, c: Candidate, d2: float, gate: tuple[float, float]) -> str:
+        quantile, p = gate
+        return f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {p:.12g})={quantile:.1f} against the current estimate"
+
+    def _reject(self, entry: _Entry, d2: float, ratio: float) -> Decision | None:
+        """Reject a candidate the gate of its power (``ratio``, :meth:`_gate_of`) refuses; it is judged again if σ0²
+        rises until its d² would pass that gate (:meth:`_regate_rejected`)."""
+        entry.weak = ratio > self.config.weak_gate_ratio
+        gate = self._gate_of(ratio)
+        decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2, gate))
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1) at today's gate
             self._gate_rejected.add(entry.candidate.index)
         return decision
 
     def _regate_rejected(self) -> None:
         """Candidates the gate rejected while σ0² (or the gate: a clean stream) read lower, whose d² over today's
-        σ0² would pass today's gate, are judged again from the next review (the estimate and paths may have moved,
-        so only a fresh gate decides). σ0² is a quantile estimate that grows as closures arrive: measured on
-        manhattan random 10 %, true closures 82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165);
-        from pose 500 on it reads 0.66-0.74, where they pass."""
+        σ0² would pass today's gate (the strict one, if a weak gate rejected them: :meth:`_gate_of`), are judged
+        again from the next review (the estimate and paths may have moved, so only a fresh gate decides). Measured
+        on w10000 local-group 100 % with clean streams, judged again at the clean gate: 11 false candidates that
+        weak gates had rejected at d²/σ0² 34-57 passed a fresh gate at review 5,401 and joined a clique of 45.
+        σ0² is a quantile estimate that grows as closures arrive: measured on manhattan random 10 %, true closures
+        82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); from pose 500 on it reads 0.66-0.74,
+        where they pass."""
         threshold = self.gate * self.variance_factor  # the raw d² that passes
         risen = self._regated_threshold is None or threshold > self._regated_threshold
         self._regated_threshold = threshold
         if not risen:
             return
         pending = set(self._pending)  # requeued since (_requeue_rejected): judged again already
-        again = [i for i in self._gate_rejected if i not in pending and
-                 self._entries[i].raw_d2 / self.variance_factor <= self.gate]
+        again = [i for i in self._gate_rejected if i not in pending and self._entries[i].raw_d2 /
+                 self.variance_factor <= (self.strict_gate if self._entries[i].weak else self.gate)]
         self._gate_rejected.difference_update(again)
         self._requeue(again)
 
@@ -699,8 +717,8 @@ class ConsistencyVerifier(Verifier):
                     d2, ratio = conflict, max(ratio, self.config.weak_gate_ratio * 2)
                 entry.gated = (self._paths.version, d2, ratio)
             _, d2, ratio = entry.gated
-            if d2 > self.gate:
-                changes.append(self._reject(entry, d2))
+            if d2 > self._gate_of(ratio)[0]:
+                changes.append(self._reject(entry, d2, ratio))
                 continue
             weak.append((index, d2, ratio))
         still: list[int] = []
@@ -725,7 +743,7 @@ class ConsistencyVerifier(Verifier):
                 beaten = strong and self._beaten(entry)
                 if beaten:
                     strong, power = False, f"{power}, inconsistent with {beaten} closure(s) that won over it"
-                why = f"{self._d2_text(d2)} ≤ {self.gate:.1f}, {power}"
+                why = f"{self._d2_text(d2)} ≤ {self._gate_of(ratio)[0]:.1f}, {power}"
                 if strong or (index in clique and len(clique) >= self.config.min_support):
                     if not strong:
                         entry.group = self._group_of(clique)
@@ -833,20 +851,20 @@ class ConsistencyVerifier(Verifier):
     def _conflict_d2(self, entry: _Entry, d2: float) -> float | None:
         """For a candidate the estimate refuses while provisional groups stand: its d² against the measurements
         without them, if that passes (the candidate contradicts a group, not the evidence); else None."""
-        if d2 <= self.gate or not self._groups:
+        if d2 <= self.strict_gate or not self._groups:
             return None
         c = entry.candidate
         chain = self._paths.chain_measured(c.key_from, c.key_to)
-        if chain is not None and self._measured_d2(entry, *chain) > self.gate:
+        if chain is not None and self._measured_d2(entry, *chain) > self.strict_gate:
             return None  # it contradicts the odometry itself (the O(1) test refuses most false candidates)
         prov = self._provisional_edges()
         if not set(prov).intersection(self._paths.path_edges(c.key_from, c.key_to)):
             return None  # its poses are not linked through a group: no group is what it contradicts
         alone = self._cycle_d2(entry, prov)
-        return alone if alone is not None and alone <= self.gate else None
+        return alone if alone is not None and alone <= self.strict_gate else None
 
     def _conflict_reason(self, c: Candidate, d2: float, alone: float) -> str:
-        return (f"{_who(c)}: d²/σ0²={d2:.1f} > {self.gate:.1f} against the estimate but {alone:.1f} against the "
+        return (f"{_who(c)}: d²/σ0²={d2:.1f} > {self.strict_gate:.1f} against the estimate but {alone:.1f} against the "
                 "measurements without the provisional group(s) it contradicts; waiting for a consistent set of "
                 f"{self.config.min_support} to compete with them")
 
@@ -873,14 +891,15 @@ class ConsistencyVerifier(Verifier):
                 if len(self._groups) > 1:
                     others = self._group_d2(live, own)
                     with_others[group] = d2 if others is None else others
-        refuted = {g for g, d2 in alone.items() if d2 > self.gate}
+        refuted = {g for g, d2 in alone.items() if d2 > self.strict_gate}
         appeals = {g: self._appeal(g, prov) for g in sorted(refuted)}
         held = {g for g, reopen in appeals.items() if reopen}  # judged again next review, with what it contradicts
         if held:
             refuted -= held
             self._reopen(sorted({h for reopen in appeals.values() for h in reopen}))
             self._groups_changed = True
-        conflicted = [g for g in alone if g not in refuted and (g in held or with_others.get(g, 0.0) > self.gate)]
+        conflicted = [g for g in alone if g not in refuted and (
+            g in held or with_others.get(g, 0.0) > self.strict_gate)]
         if len(conflicted) >= 1:
             best = min(alone[g] for g in alone if g not in refuted)
             refuted |= {g for g in conflicted if alone[g] - best > self.config.hypothesis_margin}
@@ -888,7 +907,7 @@ class ConsistencyVerifier(Verifier):
         for group in sorted(refuted):
             since, members = self._groups.pop(group)
             why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
-                   f"competing {min(alone.values()):.1f}, gate {self.gate:.1f}, σ0²={self.variance_factor:.3g})")
+                   f"competing {min(alone.values()):.1f}, gate {self.strict_gate:.1f}, σ0²={self.variance_factor:.3g})")
             self._reopened.discard(group)
             self._indirect.pop(group, None)
             changes += self._refute(since, members, self._dependents.pop(group, []), why)
@@ -934,7 +953,7 @@ class ConsistencyVerifier(Verifier):
             return []
         without = hidden + [e for e, g in by_edge.items() if g in found]
         d2 = self._group_d2(live, without)
-        return found if d2 is not None and d2 <= self.gate else []
+        return found if d2 is not None and d2 <= self.strict_gate else []
 
     def _reopen(self, groups: list[int]) -> None:
         """Confirmed groups made provisional again (their closures stay accepted until judged)."""
@@ -955,7 +974,7 @@ class ConsistencyVerifier(Verifier):
         """The d² a group's member must fit within on its own, and its name: the retraction quantile, or the
         gate itself (``strict``) for a group re-opened by a later one (:meth:`_appeal`)."""
         if strict:
-            return self.gate, f"χ²(6, {self._gate_p:.12g})={self.gate:.1f}"
+            return self.strict_gate, f"χ²(6, {self.config.gate_probability:.12g})={self.strict_gate:.1f}"
         return self.retract_gate, f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"
 
     def _strays(self, members: list[int], hidden: list[int], strict: bool = False) -> dict[int, float]:
@@ -1103,10 +1122,10 @@ class ConsistencyVerifier(Verifier):
         changes: list[Decision] = []
         for group, (since, members, dependents) in early.items():
             d2 = self._group_d2(self._live(members), hidden)
-            if d2 is not None and d2 > self.gate:
+            if d2 is not None and d2 > self.strict_gate:
                 self._confirmed.pop(group, None)
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
-                       f"median d²/σ0²={d2:.1f} > {self.gate:.1f} against the measurements without the groups "
+                       f"median d²/σ0²={d2:.1f} > {self.strict_gate:.1f} against the measurements without the groups "
                        "confirmed before")
                 changes += self._refute(since, members, dependents, why)
             elif d2 is not None:

@@ -575,6 +575,30 @@ def test_cholesky_failure_with_fallback_switches_to_qr(monkeypatch):
     assert s.num_factors == reference.num_factors + 1
 
 
+def test_a_session_on_qr_goes_back_to_cholesky_after_cholesky_retry_batches(monkeypatch):
+    """A Cholesky failure is local to its linearisation point: a session that fell back to QR re-seeds on Cholesky
+    at its estimate after ``cholesky_retry`` batches, and waits twice as long when Cholesky fails there again."""
+    s, poses = _failure_session(SessionConfig(cholesky_retry=3))
+    reference = _reference(with_batch=True)
+    failures = _failing(monkeypatch, s, "b6", only_cholesky=True)
+    s.apply(_failing_batch(poses))
+    assert s.factorization == "QR"
+    tried = [len(failures)]
+    for k in range(7, 16):
+        if k == 15:
+            monkeypatch.undo()  # Cholesky solves the graph again
+        for session in (s, reference):
+            session.apply([between(f"a/{k - 1}", f"a/{k}", STEP)])
+        tried.append(len(failures))
+    # the retry 3 batches after the fall fails (Cholesky still throws), the next one waits 6 and succeeds
+    first = tried[0]
+    assert tried == [first, first, first, first + 1, first + 1, first + 1, first + 1, first + 1, first + 1,
+                     first + 1]
+    assert s.factorization == "CHOLESKY"
+    assert s.num_factors == reference.num_factors == s.graph().size()
+    _assert_as_good_as(s, reference)
+
+
 def test_a_transient_failure_still_applies_the_batch(monkeypatch):
     s, poses = _failure_session()
     original = s._isam_update

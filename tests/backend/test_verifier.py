@@ -714,7 +714,7 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
     """intel (shared intel.g2o), random 10 %, seed 1: 3 of its 785 true closures read d²/σ0² 32-63 at the end
     against the strict gate's 27.9 (real closures' tails are heavier than χ²'s), and the strict verifier misses
     them (measured: 2 gate rejections and 1 retraction; ATE 5.2 mm against the outlier-free 0.11). Few new
-    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (off by default) the stream is clean,
+    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (0.25, the default) the stream is clean,
     and every true closure stands."""
     from backend import catalogue
 
@@ -786,6 +786,72 @@ def test_the_pairwise_test_stays_strict_while_the_stream_is_clean():
     verifier.restore_state(state)
     assert verifier.gate > 40.0 > verifier.strict_gate > 20.0
     assert not verifier._pair_ok(1, 2) and verifier._pair_ok(3, 4)
+
+
+def _clean_verifier() -> ConsistencyVerifier:
+    """A verifier whose stream reads clean (300 first gates passed once σ0² settled): at the clean quantiles."""
+    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
+    verifier._first_gates, verifier._failed_first = [False] * 300, 0
+    verifier._set_mode()
+    assert verifier.clean and verifier.gate == pytest.approx(63.2, abs=0.05) and verifier.strict_gate < 28
+    return verifier
+
+
+def test_a_clean_stream_gates_strong_candidates_at_the_clean_quantile_and_weak_ones_at_the_strict(monkeypatch):
+    """A weakly gated candidate is decided by mutual support, and false groups pass their first gates behind weak
+    gates, so the stream's contamination measure cannot see them: w10000 local-group 100 % (seed 1) accepted 158
+    false closures against 149 with weak gates at the clean quantile too (measured). A strong gate at d²/σ0² 40
+    passes a clean stream's gate (63.2); a weak one at 40 fails, at 20 it waits for support."""
+    rng = np.random.default_rng(3)
+    poses = {k: _random_pose(rng) for k in range(6)}
+    ends = [(0, 1), (2, 3), (4, 5)]
+    specs = parse_factors([_closure(a, b, poses[a].between(poses[b]), f"c{m}") for m, (a, b) in enumerate(ends)])
+    candidates = [Candidate(m, spec, a, b, poses[a].between(poses[b]), gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+                  for m, ((a, b), spec) in enumerate(zip(ends, specs, strict=True))]
+    d2 = {0: 40.0, 1: 40.0, 2: 20.0}
+    ratio = {0: 2.0, 1: 20.0, 2: 20.0}  # prediction/measurement variance: 0 strong, 1 and 2 weak
+
+    def innovation(self, c, view=None, exact=False):
+        self._entries[c.index].raw_d2 = d2[c.index] * self.variance_factor
+        return np.zeros(6), np.eye(6), d2[c.index]
+
+    monkeypatch.setattr(ConsistencyVerifier, "innovation", innovation)
+    monkeypatch.setattr(ConsistencyVerifier, "_ratio", lambda self, entry, S: ratio[entry.candidate.index])
+    verifier = _clean_verifier()
+    decisions = {d.candidate.index: d for d in verifier.decide(candidates, _PosesView(poses))}
+    assert [decisions[i].status for i in range(3)] == ["accepted", "rejected", "pending"]
+    assert "χ²(6, 0.99999999999)=63.2" in decisions[0].reason
+    assert "χ²(6, 0.9999)=27.9" in decisions[1].reason and "≤ 27.9 but a weak gate" in decisions[2].reason
+    strict = ConsistencyVerifier(ConsistencyConfig(clean_odds=0))
+    assert [d.status for d in strict.decide(candidates, _PosesView(poses))] == ["rejected", "rejected", "pending"]
+
+
+def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
+    """σ0² rising (or the stream turning clean) re-opens gate rejections whose d² would pass today's gate, but only
+    the strict gate for those a weak gate rejected: measured on w10000 local-group 100 % (seed 1), 11 false
+    candidates rejected at d²/σ0² 34-57 and judged again at the clean gate joined a clique of 45."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    verifier = _clean_verifier()
+    verifier.variance_factor = 0.01
+    for index, weak in ((0, False), (1, True)):  # both rejected at d²/σ0² 40: above 27.9, within 63.2
+        entry = _Entry(None, np.eye(6), np.eye(6), Status.REJECTED, 0)
+        entry.raw_d2, entry.weak = 40.0 * verifier.variance_factor, weak
+        verifier._entries[index] = entry
+        verifier._gate_rejected.add(index)
+    verifier._regate_rejected()
+    assert verifier._pending == [0] and verifier._gate_rejected == {1}
+
+
+def test_a_clean_stream_judges_provisional_groups_at_the_strict_quantile(monkeypatch):
+    """Groups are judged by mutual support against the measurements without them, which the contamination measure
+    cannot see either: a group whose median reads d²/σ0² 40 is refuted in a clean stream too (gate 63.2)."""
+    monkeypatch.setattr(ConsistencyVerifier, "_group_d2", lambda self, live, hidden: 40.0)
+    verifier = _clean_verifier()
+    verifier._groups = {1: (0, [])}
+    verifier._check_groups(full=False)
+    assert not verifier._groups
 
 
 def test_closures_that_lean_on_a_group_through_its_dependents_are_hidden_when_it_is_judged_again():
