@@ -62,7 +62,7 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
    offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
-10. Clean streams (``clean_odds``): real closures' innovations have heavier tails than χ²'s (intel: 3
+10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s (intel: 3
    of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a stream with as
    many false candidates as true ones cost a clean stream its true tails. While few new candidates fail their first
    gate at the strict quantile, the tests that judge a closure on its own evidence (a strong gate, the fit check,
@@ -70,8 +70,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    stay strict (:meth:`ConsistencyVerifier._gate_of`): a weak gate, and the judging again of what a weak gate
    rejected; a group's judgement against the measurements without the groups, and a candidate's conflict with one;
    the pairwise test. False groups pass their first gates behind weak gates, where the contamination measure cannot
-   see them: with those tests clean too, w10000 local-group 100 % accepted 158 false closures against 149 (11 false
-   candidates weak gates had rejected, judged again at the clean gate, joined a clique of 45), and under the clean
+   see them: with those tests clean too, w10000 local-group 100 % accepted 158 false closures against 149 (7 false
+   candidates rejected at d²/σ0² 34-57, judged again at the clean gate, joined a clique of 45), and under the clean
    pairwise quantile false ones joined cliques on w10000 random 10 % (41 accepted for a while, 2,033 retractions,
    ATE 1.3 -> 70.8 mm). Nor does the pairwise test add the odometry along its legs, which it neglects: measured
    with the chain's path bound added while the stream is clean, manhattan's 10 % rows gained recall (0.960-0.967
@@ -131,13 +131,16 @@ class ConsistencyConfig(BaseModel):
     clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
                                              "``retract_probability`` but the batch test's, while the stream is clean "
                                              "(χ²(6)=73.3).")
-    clean_odds: float = Field(default=0.25, ge=0, description="The stream is clean while the candidates that failed "
+    clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
                               "their first gate (at ``gate_probability``) number at most this many per candidate "
-                              "that passed it, among the last ``contamination_window``; 0: never. Measured over the "
-                              "verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts all 785 "
-                              "true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1); w10000 local-group 100 % "
-                              "decides as without it (149 false closures), which it did not while weak gates and "
-                              "group judgements were clean too (158: :meth:`ConsistencyVerifier._gate_of`).")
+                              "that passed it, among the last ``contamination_window``; 0 (default): never. Measured "
+                              "over the verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts "
+                              "all 785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1), manhattan's 10 % rows "
+                              "read ATE 0.839-0.855 m against 0.854-0.859, and w10000 local-group 100 % decides as "
+                              "without it (149 false closures; 158 while weak gates and group judgements were clean "
+                              "too: :meth:`ConsistencyVerifier._gate_of`). Off by default: on w10000 random 10 % it "
+                              "retracted 5,914 closures against 86 and lost 35 of 54,312 true ones (ATE 1.3 -> "
+                              "3.4 mm); why, not established.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -677,8 +680,9 @@ class ConsistencyVerifier(Verifier):
         """Candidates the gate rejected while σ0² (or the gate: a clean stream) read lower, whose d² over today's
         σ0² would pass today's gate (the strict one, if a weak gate rejected them: :meth:`_gate_of`), are judged
         again from the next review (the estimate and paths may have moved, so only a fresh gate decides). Measured
-        on w10000 local-group 100 % with clean streams, judged again at the clean gate: 11 false candidates that
-        weak gates had rejected at d²/σ0² 34-57 passed a fresh gate at review 5,401 and joined a clique of 45.
+        on w10000 local-group 100 % with clean streams, judged again at the clean gate: 7 false candidates rejected
+        at d²/σ0² 34-57 passed fresh weak gates (3.5-27.1) and joined a clique of 45 (158 false closures at the end
+        of the stream against 149).
         σ0² is a quantile estimate that grows as closures arrive: measured on manhattan random 10 %, true closures
         82->122 and 196->221 were rejected at σ0²=0.094 (d²/σ0² 150-165); from pose 500 on it reads 0.66-0.74,
         where they pass."""

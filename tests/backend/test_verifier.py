@@ -714,7 +714,7 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
     """intel (shared intel.g2o), random 10 %, seed 1: 3 of its 785 true closures read d²/σ0² 32-63 at the end
     against the strict gate's 27.9 (real closures' tails are heavier than χ²'s), and the strict verifier misses
     them (measured: 2 gate rejections and 1 retraction; ATE 5.2 mm against the outlier-free 0.11). Few new
-    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (0.25, the default) the stream is clean,
+    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (off by default) the stream is clean,
     and every true closure stands."""
     from backend import catalogue
 
@@ -828,8 +828,9 @@ def test_a_clean_stream_gates_strong_candidates_at_the_clean_quantile_and_weak_o
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
     """σ0² rising (or the stream turning clean) re-opens gate rejections whose d² would pass today's gate, but only
-    the strict gate for those a weak gate rejected: measured on w10000 local-group 100 % (seed 1), 11 false
-    candidates rejected at d²/σ0² 34-57 and judged again at the clean gate joined a clique of 45."""
+    the strict gate for those a weak gate rejected: measured on w10000 local-group 100 % (seed 1), 7 false
+    candidates rejected at d²/σ0² 34-57 and judged again at the clean gate passed fresh weak gates and joined a
+    clique of 45 (158 false closures at the end against 149)."""
     from backend.verification.base import Status
     from backend.verification.consistency import _Entry
 
