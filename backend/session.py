@@ -93,8 +93,8 @@ class SessionConfig(BaseModel):
         default=100, ge=0, description="A session that fell back to QR because Cholesky could not seed it re-seeds "
         "on Cholesky at its estimate after this many batches (twice as many each time Cholesky fails again within "
         "the last wait); 0: QR until its next checkpoint. Measured on manhattan random 10 % with the verifier's "
-        "clean streams (seed 1): a Cholesky seed failed at batch 2,125, and iSAM2 on QR to the end of the stream "
-        "took 24 s of updates against 10 s without the failure.")
+        "clean streams (seed 1), where a Cholesky seed failed at batch 2,125: back on Cholesky at 2,225, iSAM2's "
+        "updates took 19.1 s against 39.8 s on QR to the end of the stream (side by side).")
     relinearize_threshold: float = Field(default=0.1, gt=0)
     relinearize_skip: int = Field(default=10, ge=1)
     settle_min_created: int = Field(
