@@ -137,10 +137,12 @@ class ConsistencyConfig(BaseModel):
                               "over the verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts "
                               "all 785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1), manhattan's 10 % rows "
                               "read ATE 0.839-0.855 m against 0.854-0.859, and w10000 local-group 100 % decides as "
-                              "without it (149 false closures; 158 while weak gates and group judgements were clean "
-                              "too: :meth:`ConsistencyVerifier._gate_of`). Off by default: on w10000 random 10 % it "
-                              "retracted 5,914 closures against 86 and lost 35 of 54,312 true ones (ATE 1.3 -> "
-                              "3.4 mm); why, not established.")
+                              "without it (149 false closures; 158 while what weak gates had rejected was judged "
+                              "again at the clean gate: :meth:`ConsistencyVerifier._regate_rejected`). Off by "
+                              "default: on w10000 random 10 % it retracted 5,914 closures against 86 and lost 35 of "
+                              "54,312 true ones (ATE 1.3 -> 3.4 mm): a false closure accepted behind a weak gate, "
+                              "its kernel widened to k=122, passed the clean fit check (whitened residual² 43.3) "
+                              "and bent the map, where the strict one retracts it.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")

@@ -799,9 +799,9 @@ def _clean_verifier() -> ConsistencyVerifier:
 
 def test_a_clean_stream_gates_strong_candidates_at_the_clean_quantile_and_weak_ones_at_the_strict(monkeypatch):
     """A weakly gated candidate is decided by mutual support, and false groups pass their first gates behind weak
-    gates, so the stream's contamination measure cannot see them: w10000 local-group 100 % (seed 1) accepted 158
-    false closures against 149 with weak gates at the clean quantile too (measured). A strong gate at d²/σ0² 40
-    passes a clean stream's gate (63.2); a weak one at 40 fails, at 20 it waits for support."""
+    gates, so the stream's contamination measure cannot see them (w10000 local-group 100 %, seed 1: 158 false
+    closures against 149 with every test clean). A strong gate at d²/σ0² 40 passes a clean stream's gate (63.2); a
+    weak one at 40 fails, at 20 it waits for support."""
     rng = np.random.default_rng(3)
     poses = {k: _random_pose(rng) for k in range(6)}
     ends = [(0, 1), (2, 3), (4, 5)]
