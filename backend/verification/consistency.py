@@ -62,26 +62,28 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
    offset can fit closure by closure and still fail as a whole once later loops hold the trajectory it bends.
-10. Clean streams (``clean_odds``, off by default): real closures' innovations have heavier tails than χ²'s (intel: 3
-   of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a stream with as
-   many false candidates as true ones cost a clean stream its true tails. While few new candidates fail their first
-   gate at the strict quantile, the tests that judge a closure on its own evidence (a strong gate, the fit check,
-   re-admission, a group member's own fit) are taken at the clean quantiles. The tests that mutual support decides
-   stay strict (:meth:`ConsistencyVerifier._gate_of`): a weak gate, and the judging again of what a weak gate
-   rejected; a group's judgement against the measurements without the groups, and a candidate's conflict with one;
-   the pairwise test. False groups pass their first gates behind weak gates, where the contamination measure cannot
-   see them: with those tests clean too, w10000 local-group 100 % accepted 158 false closures against 149 (7 false
-   candidates rejected at d²/σ0² 34-57, judged again at the clean gate, joined a clique of 45), and under the clean
-   pairwise quantile false ones joined cliques on w10000 random 10 % (41 accepted for a while, 2,033 retractions,
-   ATE 1.3 -> 70.8 mm). Nor does the pairwise test add the odometry along its legs, which it neglects: measured
-   with the chain's path bound added while the stream is clean, manhattan's 10 % rows gained recall (0.960-0.967
-   -> 0.977-0.980; 0.982-0.986 and ATE 0.84-0.86 -> 0.75 m with what it had refused for want of a consistent set
-   judged again), but with both sphere2500 random 1000 let 8 false closures into cliques for a while and lost 31
-   true ones (recall 1.0 -> 0.987, ATE 0.203 -> 0.214 m). The failures are
-   counted at the strict gate whichever quantiles are in force, so a clean stream does not read cleaner for being
-   judged as one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the gate may be blind to
-   what the stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it settled, 1,000x above
-   where it settles, and the strict gate passed nearly every false candidate).
+10. Clean streams (``clean_odds``, 0.25 by default): real closures' innovations have heavier tails than χ²'s (intel:
+   3 of 785 true closures read d²/σ0² 32-63, where the gate is 27.9), so quantiles strict enough for a stream with
+   as many false candidates as true ones cost a clean stream its true tails. While few new candidates fail their
+   first gate at the strict quantile, the tests that judge a closure on its own evidence (a strong gate, the fit
+   check, re-admission, a group member's own fit) are taken at the clean quantiles. The tests that mutual support
+   decides stay strict (:meth:`ConsistencyVerifier._gate_of`): a weak gate, and the judging again of what a weak
+   gate rejected; a group's judgement against the measurements without the groups, and a candidate's conflict with
+   one; the pairwise test; the fit check of a provisional group's member behind a widened kernel, which pulls the
+   map to itself (:meth:`ConsistencyVerifier._fit_gate`). False groups pass their first gates behind weak gates,
+   where the contamination measure cannot see them: with those tests clean too, w10000 local-group 100 % accepted
+   158 false closures against 149 (7 false candidates rejected at d²/σ0² 34-57, judged again at the clean gate,
+   joined a clique of 45), under the clean pairwise quantile false ones joined cliques on w10000 random 10 % (41
+   accepted for a while, 2,033 retractions, ATE 1.3 -> 70.8 mm), and under the clean fit check one false member
+   there bent the map (5,914 retractions, ATE 1.3 -> 3.4 mm). Nor does the pairwise test add the odometry along its
+   legs, which it neglects: measured with the chain's path bound added while the stream is clean, manhattan's 10 %
+   rows gained recall (0.960-0.967 -> 0.977-0.980; 0.982-0.986 and ATE 0.84-0.86 -> 0.75 m with what it had refused
+   for want of a consistent set judged again), but with both sphere2500 random 1000 let 8 false closures into
+   cliques for a while and lost 31 true ones (recall 1.0 -> 0.987, ATE 0.203 -> 0.214 m). The failures are counted
+   at the strict gate whichever quantiles are in force, so a clean stream does not read cleaner for being judged as
+   one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the gate may be blind to what the
+   stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it settled, 1,000x above where it
+   settles, and the strict gate passed nearly every false candidate).
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
@@ -130,19 +132,17 @@ class ConsistencyConfig(BaseModel):
                                           "of random 10 % (seed 1).")
     clean_retract_probability: float = Field(default=1 - 1e-13, gt=0, lt=1, description="Every test taken at "
                                              "``retract_probability`` but the batch test's, while the stream is clean "
-                                             "(χ²(6)=73.3).")
-    clean_odds: float = Field(default=0.0, ge=0, description="The stream is clean while the candidates that failed "
-                              "their first gate (at ``gate_probability``) number at most this many per candidate "
-                              "that passed it, among the last ``contamination_window``; 0 (default): never. Measured "
-                              "over the verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts "
-                              "all 785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1), manhattan's 10 % rows "
-                              "read ATE 0.839-0.855 m against 0.854-0.859, and w10000 local-group 100 % decides as "
-                              "without it (149 false closures; 158 while what weak gates had rejected was judged "
-                              "again at the clean gate: :meth:`ConsistencyVerifier._regate_rejected`). Off by "
-                              "default: on w10000 random 10 % it retracted 5,914 closures against 86 and lost 35 of "
-                              "54,312 true ones (ATE 1.3 -> 3.4 mm): a false closure accepted behind a weak gate, "
-                              "its kernel widened to k=122, passed the clean fit check (whitened residual² 43.3) "
-                              "and bent the map, where the strict one retracts it.")
+                                             "(χ²(6)=73.0).")
+    clean_odds: float = Field(default=0.25, ge=0, description="The stream is clean while the candidates that "
+                              "failed their first gate (at ``gate_probability``) number at most this many per "
+                              "candidate that passed it, among the last ``contamination_window``; 0: never. Measured "
+                              "over the verifier benchmark (seed 1), 0.25 against 0: every intel 10 % row accepts all "
+                              "785 true closures (ATE 5.2 -> 0.1 mm, the outlier-free 0.1); w10000 random 10 % "
+                              "decides as without it (recall 1.0, ATE 1.3 mm), now that the fit check of a provisional "
+                              "member behind a widened kernel stays strict (:meth:`ConsistencyVerifier._fit_gate`; "
+                              "before: 5,914 retractions, ATE 3.4 mm); w10000 local-group 100 % accepts 149 false "
+                              "closures, as without it (158 while what weak gates had rejected was judged again at the "
+                              "clean gate: :meth:`ConsistencyVerifier._regate_rejected`).")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -315,7 +315,7 @@ class ConsistencyVerifier(Verifier):
         self._clean = (self.config.clean_gate_probability, self.config.clean_retract_probability)
         self._gate_p, self._retract_p = self._strict
         self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
-        self.retract_gate = float(chi2.ppf(self.config.retract_probability, 6))
+        self.retract_gate = self.strict_retract = float(chi2.ppf(self.config.retract_probability, 6))
         self._first_gates: list[bool] = []  # failed the strict gate, per new candidate: the stream's contamination
         self._failed_first = 0  # ... of them True
         self._clean_z = float(norm.ppf(self.config.clean_confidence))
@@ -1289,12 +1289,29 @@ class ConsistencyVerifier(Verifier):
             full or e.batch >= horizon)]
         residuals = self._residuals2(entries) if full else [self._residual2(e) for e in entries]
         for entry, r2 in zip(entries, residuals, strict=True):
-            if r2 > self.retract_gate:
+            limit, name = self._fit_gate(entry)
+            if r2 > limit:
                 changes.append(self._set(entry, Status.RETRACTED,
                                          f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
-                                         f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"))
+                                         f"{name}"))
                 self._link(entry, False)
         return changes
+
+    def _fit_gate(self, entry: _Entry) -> tuple[float, str]:
+        """The whitened residual² an accepted closure is retracted above, and its name: the retraction quantile
+        in force, but the strict one for a provisional group's member whose kernel was widened. Such a closure
+        passed a weak gate with a large innovation, on mutual support alone, and behind its widened kernel it
+        pulls the map towards itself until it fits: its residual is not evidence a clean stream's tails excuse.
+        Measured on w10000 random 10 % (seed 1, clean mode): a false member, 614→1957, widened to k=122, read
+        residual² 43.3 five reviews on; under the clean quantile (73.0) it stood and bent the map, and 5,914
+        closures were retracted (ATE 1.3 -> 3.4 mm). Intel's true members that need the clean quantile keep the
+        default kernel (346→1375, k=5, residual² 39.9)."""
+        kernel, default = entry.kernel, make_kernel(None, self.config.default_kernel)[1]
+        widened = (entry.candidate.spec.kernel is None and kernel is not None and kernel.parameter is not None
+                   and default is not None and kernel.parameter > default)
+        if widened and entry.group is not None and self.retract_gate > self.strict_retract:
+            return self.strict_retract, f"χ²(6, {self._strict[1]:.12g})={self.strict_retract:.1f} (widened kernel)"
+        return self.retract_gate, f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"
 
     def _readmit(self) -> list[Decision]:
         changes = []

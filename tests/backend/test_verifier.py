@@ -714,7 +714,7 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
     """intel (shared intel.g2o), random 10 %, seed 1: 3 of its 785 true closures read d²/σ0² 32-63 at the end
     against the strict gate's 27.9 (real closures' tails are heavier than χ²'s), and the strict verifier misses
     them (measured: 2 gate rejections and 1 retraction; ATE 5.2 mm against the outlier-free 0.11). Few new
-    candidates fail their first gate (78 false in 863), so with ``clean_odds`` (off by default) the stream is clean,
+    candidates fail their first gate (78 false in 863), so with ``clean_odds`` 0.25 (the default) the stream is clean,
     and every true closure stands."""
     from backend import catalogue
 
@@ -824,6 +824,39 @@ def test_a_clean_stream_gates_strong_candidates_at_the_clean_quantile_and_weak_o
     assert "χ²(6, 0.9999)=27.9" in decisions[1].reason and "≤ 27.9 but a weak gate" in decisions[2].reason
     strict = ConsistencyVerifier(ConsistencyConfig(clean_odds=0))
     assert [d.status for d in strict.decide(candidates, _PosesView(poses))] == ["rejected", "rejected", "pending"]
+
+
+def test_a_clean_stream_fit_checks_a_provisional_member_with_a_widened_kernel_at_the_strict_quantile(monkeypatch):
+    """Behind a kernel widened to its innovation, a closure accepted on mutual support pulls the map to itself
+    until it fits: w10000 random 10 % (seed 1, clean mode), a false member 614→1957 at k=122 read residual² 43.3,
+    stood under the clean quantile (73.0) and 5,914 closures were retracted. At 43.3 it is retracted (38.3); a
+    member at the default k=5, a closure accepted on its own gate, and a client's kernel keep the clean quantile
+    (intel's true member 346→1375: k=5, residual² 39.9)."""
+    from backend.factors.specs import RobustKernel
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    z = gtsam.Pose3()
+    plain, client = parse_factors([_closure(0, 1, z, "plain"),
+                                   {**_closure(0, 1, z, "client"), "kernel": {"name": "cauchy", "parameter": 122.0}}])
+    verifier = _clean_verifier()
+
+    def accepted(index, spec, group, k):
+        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+        entry = _Entry(candidate, np.eye(6), np.eye(6), Status.ACCEPTED, -1, group=group,
+                       kernel=RobustKernel(name="cauchy", parameter=k))
+        verifier._entries[index] = entry
+        return entry
+
+    cases = [accepted(0, plain, 3, 122.0), accepted(1, plain, 3, 5.0), accepted(2, plain, None, 122.0),
+             accepted(3, client, 3, 122.0)]
+    assert [round(verifier._fit_gate(e)[0], 1) for e in cases] == [38.3, 73.0, 73.0, 73.0]
+    monkeypatch.setattr(ConsistencyVerifier, "_residuals2", lambda self, entries: np.full(len(entries), 43.3))
+    retracted = verifier._fit_check(full=True)
+    assert [d.candidate.index for d in retracted] == [0] and "(widened kernel)" in retracted[0].reason
+    assert [e.status for e in cases] == ["retracted", "accepted", "accepted", "accepted"]
+    strict = ConsistencyVerifier(ConsistencyConfig(clean_odds=0))
+    assert {round(strict._fit_gate(e)[0], 1) for e in cases} == {38.3}
 
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
