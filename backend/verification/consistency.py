@@ -142,7 +142,8 @@ class ConsistencyConfig(BaseModel):
                               "member behind a widened kernel stays strict (:meth:`ConsistencyVerifier._fit_gate`; "
                               "before: 5,914 retractions, ATE 3.4 mm); w10000 local-group 100 % accepts 149 false "
                               "closures, as without it (158 while what weak gates had rejected was judged again at the "
-                              "clean gate: :meth:`ConsistencyVerifier._regate_rejected`).")
+                              "clean gate: :meth:`ConsistencyVerifier._regate_rejected`). It costs manhattan random "
+                              "10 % 8 true closures (recall 0.9667 -> 0.9626, ATE 0.859 -> 0.853 m).")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -316,6 +317,7 @@ class ConsistencyVerifier(Verifier):
         self._gate_p, self._retract_p = self._strict
         self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
         self.retract_gate = self.strict_retract = float(chi2.ppf(self.config.retract_probability, 6))
+        self._default_parameter = make_kernel(None, self.config.default_kernel)[1]  # what _kernel widens from
         self._first_gates: list[bool] = []  # failed the strict gate, per new candidate: the stream's contamination
         self._failed_first = 0  # ... of them True
         self._clean_z = float(norm.ppf(self.config.clean_confidence))
@@ -1289,29 +1291,32 @@ class ConsistencyVerifier(Verifier):
             full or e.batch >= horizon)]
         residuals = self._residuals2(entries) if full else [self._residual2(e) for e in entries]
         for entry, r2 in zip(entries, residuals, strict=True):
-            limit, name = self._fit_gate(entry)
+            limit = self._fit_gate(entry)
             if r2 > limit:
+                name = (f"χ²(6, {self._retract_p:.12g})={limit:.1f}" if limit == self.retract_gate else
+                        f"χ²(6, {self._strict[1]:.12g})={limit:.1f} (widened kernel)")
                 changes.append(self._set(entry, Status.RETRACTED,
                                          f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
                                          f"{name}"))
                 self._link(entry, False)
         return changes
 
-    def _fit_gate(self, entry: _Entry) -> tuple[float, str]:
-        """The whitened residual² an accepted closure is retracted above, and its name: the retraction quantile
-        in force, but the strict one for a provisional group's member whose kernel was widened. Such a closure
+    def _fit_gate(self, entry: _Entry) -> float:
+        """The whitened residual² an accepted closure is retracted above: the retraction quantile in force, but
+        the strict one for a provisional group's member whose kernel was widened. Such a closure
         passed a weak gate with a large innovation, on mutual support alone, and behind its widened kernel it
         pulls the map towards itself until it fits: its residual is not evidence a clean stream's tails excuse.
         Measured on w10000 random 10 % (seed 1, clean mode): a false member, 614→1957, widened to k=122, read
         residual² 43.3 five reviews on; under the clean quantile (73.0) it stood and bent the map, and 5,914
-        closures were retracted (ATE 1.3 -> 3.4 mm). Intel's true members that need the clean quantile keep the
-        default kernel (346→1375, k=5, residual² 39.9)."""
-        kernel, default = entry.kernel, make_kernel(None, self.config.default_kernel)[1]
-        widened = (entry.candidate.spec.kernel is None and kernel is not None and kernel.parameter is not None
-                   and default is not None and kernel.parameter > default)
-        if widened and entry.group is not None and self.retract_gate > self.strict_retract:
-            return self.strict_retract, f"χ²(6, {self._strict[1]:.12g})={self.strict_retract:.1f} (widened kernel)"
-        return self.retract_gate, f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"
+        closures were retracted (ATE 1.3 -> 3.4 mm). Intel's true member that needs the clean quantile keeps the
+        default kernel (346→1375, k=5; with every member fit-checked at the strict quantile it was retracted at
+        residual² 39.9). Called for every accepted closure at a full check: the cheap tests go first."""
+        if self.retract_gate == self.strict_retract or entry.group is None or entry.candidate.spec.kernel is not None:
+            return self.retract_gate
+        kernel, default = entry.kernel, self._default_parameter
+        widened = kernel is not None and kernel.parameter is not None and default is not None and (
+            kernel.parameter > default)
+        return self.strict_retract if widened else self.retract_gate
 
     def _readmit(self) -> list[Decision]:
         changes = []

@@ -831,7 +831,7 @@ def test_a_clean_stream_fit_checks_a_provisional_member_with_a_widened_kernel_at
     until it fits: w10000 random 10 % (seed 1, clean mode), a false member 614→1957 at k=122 read residual² 43.3,
     stood under the clean quantile (73.0) and 5,914 closures were retracted. At 43.3 it is retracted (38.3); a
     member at the default k=5, a closure accepted on its own gate, and a client's kernel keep the clean quantile
-    (intel's true member 346→1375: k=5, residual² 39.9)."""
+    (intel's true member 346→1375 at k=5)."""
     from backend.factors.specs import RobustKernel
     from backend.verification.base import Status
     from backend.verification.consistency import _Entry
@@ -850,13 +850,13 @@ def test_a_clean_stream_fit_checks_a_provisional_member_with_a_widened_kernel_at
 
     cases = [accepted(0, plain, 3, 122.0), accepted(1, plain, 3, 5.0), accepted(2, plain, None, 122.0),
              accepted(3, client, 3, 122.0)]
-    assert [round(verifier._fit_gate(e)[0], 1) for e in cases] == [38.3, 73.0, 73.0, 73.0]
+    assert [round(verifier._fit_gate(e), 1) for e in cases] == [38.3, 73.0, 73.0, 73.0]
     monkeypatch.setattr(ConsistencyVerifier, "_residuals2", lambda self, entries: np.full(len(entries), 43.3))
     retracted = verifier._fit_check(full=True)
     assert [d.candidate.index for d in retracted] == [0] and "(widened kernel)" in retracted[0].reason
     assert [e.status for e in cases] == ["retracted", "accepted", "accepted", "accepted"]
     strict = ConsistencyVerifier(ConsistencyConfig(clean_odds=0))
-    assert {round(strict._fit_gate(e)[0], 1) for e in cases} == {38.3}
+    assert {round(strict._fit_gate(e), 1) for e in cases} == {38.3}
 
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
