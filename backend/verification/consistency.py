@@ -1295,9 +1295,8 @@ class ConsistencyVerifier(Verifier):
             if r2 > limit:
                 name = (f"χ²(6, {self._retract_p:.12g})={limit:.1f}" if limit == self.retract_gate else
                         f"χ²(6, {self._strict[1]:.12g})={limit:.1f} (widened kernel)")
-                changes.append(self._set(entry, Status.RETRACTED,
-                                         f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > "
-                                         f"{name}"))
+                why = f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > {name}"
+                changes.append(self._set(entry, Status.RETRACTED, why))
                 self._link(entry, False)
         return changes
 
