@@ -790,8 +790,8 @@ class ConsistencyVerifier(Verifier):
                 self._indirect.setdefault(indirect, []).append(entry.candidate.index)
         kernel = self._kernel(entry)
         c = entry.candidate
-        decision = self._set(entry, Status.ACCEPTED,
-                             f"{_who(c)}: {why}; behind a {kernel.name} kernel (k={kernel.parameter:g})", kernel)
+        behind = "no robust kernel" if kernel.parameter is None else f"a {kernel.name} kernel (k={kernel.parameter:g})"
+        decision = self._set(entry, Status.ACCEPTED, f"{_who(c)}: {why}; behind {behind}", kernel)
         if entry.group is None:  # a provisional group must not calibrate the test that will judge it
             self._calibrate(entry)  # before it joins the path graph: measured without itself
         self._link(entry, True)

@@ -128,6 +128,21 @@ def test_gross_false_closure_rejected_true_accepted():
     assert truth  # the walk exists
 
 
+def test_a_closure_sent_without_a_robust_kernel_is_accepted_as_gaussian():
+    """A client may send ``kernel: {"name": "none"}`` (and a verifier may default to it): the reason of an accepted
+    closure named its kernel's parameter, which "none" has not, and the review raised a TypeError."""
+    g = _graph()
+    truth = _truth(60)
+    plain = {**_closure(3, 43, truth[3].between(truth[43]), "true-plain"), "kernel": {"name": "none"}}
+    for verifier in (ConsistencyVerifier(), ConsistencyVerifier(ConsistencyConfig(default_kernel="none"))):
+        session = _run(_with_extra(g, {43: [plain]}), verifier)
+        assert _status(session)["true-plain"] == "accepted"
+        record = next(r for r in session.records if r.spec.id == "true-plain")
+        assert "behind no robust kernel" in record.reason
+        assert not isinstance(record.gtsam_factor.noiseModel(), gtsam.noiseModel.Robust)
+    assert not any("cauchy" in r.reason for r in session.records if r.candidate is not None)  # the default, none
+
+
 def test_group_of_consistent_false_closures_refused_together():
     g = _graph()
     truth = _truth(60)
