@@ -418,7 +418,7 @@ class ConsistencyVerifier(Verifier):
             clique = set(self._max_clique([i for i, _, _ in strong])) if len(strong) > 1 else {strong[0][0]}
             for index, d2, ratio in strong:
                 entry = self._entries[index]
-                why = (f"{self._d2_text(d2)} ≤ χ²(6, {self._gate_p:.12g})={self.gate:.1f}, "
+                why = (f"{self._d2_text(d2)} ≤ {_chi2_text(self._gate_p, self.gate)}, "
                        f"prediction/measurement variance {ratio:.1f}")
                 if index in clique:
                     self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
@@ -668,7 +668,7 @@ class ConsistencyVerifier(Verifier):
 
     def _reject_reason(self, c: Candidate, d2: float, gate: tuple[float, float]) -> str:
         quantile, p = gate
-        return f"{_who(c)}: {self._d2_text(d2)} > χ²(6, {p:.12g})={quantile:.1f} against the current estimate"
+        return f"{_who(c)}: {self._d2_text(d2)} > {_chi2_text(p, quantile)} against the current estimate"
 
     def _reject(self, entry: _Entry, d2: float, ratio: float) -> Decision | None:
         """Reject a candidate the gate of its power (``ratio``, :meth:`_gate_of`) refuses; it is judged again if σ0²
@@ -982,8 +982,8 @@ class ConsistencyVerifier(Verifier):
         """The d² a group's member must fit within on its own, and its name: the retraction quantile, or the
         gate itself (``strict``) for a group re-opened by a later one (:meth:`_appeal`)."""
         if strict:
-            return self.strict_gate, f"χ²(6, {self.config.gate_probability:.12g})={self.strict_gate:.1f}"
-        return self.retract_gate, f"χ²(6, {self._retract_p:.12g})={self.retract_gate:.1f}"
+            return self.strict_gate, _chi2_text(self.config.gate_probability, self.strict_gate)
+        return self.retract_gate, _chi2_text(self._retract_p, self.retract_gate)
 
     def _strays(self, members: list[int], hidden: list[int], strict: bool = False) -> dict[int, float]:
         """Members of a group that passes by its median but fail, each on its own, against the measurements
@@ -1293,8 +1293,8 @@ class ConsistencyVerifier(Verifier):
         for entry, r2 in zip(entries, residuals, strict=True):
             limit = self._fit_gate(entry)
             if r2 > limit:
-                name = (f"χ²(6, {self._retract_p:.12g})={limit:.1f}" if limit == self.retract_gate else
-                        f"χ²(6, {self._strict[1]:.12g})={limit:.1f} (widened kernel)")
+                name = (_chi2_text(self._retract_p, limit) if limit == self.retract_gate else
+                        f"{_chi2_text(self._strict[1], limit)} (widened kernel)")
                 why = f"{_who(entry.candidate)}: no longer fits: whitened residual² {r2:.1f} > {name}"
                 changes.append(self._set(entry, Status.RETRACTED, why))
                 self._link(entry, False)
@@ -1337,7 +1337,7 @@ class ConsistencyVerifier(Verifier):
         if c.spec.kernel is not None:
             name, parameter, _ = make_kernel(c.spec.kernel, self.config.default_kernel)
             return RobustKernel(name=name, parameter=parameter)
-        name, parameter, _ = make_kernel(None, self.config.default_kernel)
+        name, parameter = self.config.default_kernel, self._default_parameter
         if parameter is not None:
             parameter = float(max(parameter, np.ceil(2 * np.sqrt(self._residual2(entry, calibrated=False)))))
         return RobustKernel(name=name, parameter=parameter)
@@ -1392,6 +1392,11 @@ def _chi2_quantile(q: float, dof: int) -> float:
 def _dof(e: np.ndarray) -> int:
     """3 for a planar innovation (a 2D graph lifted to SE(3): rx, ry, tz exactly zero), else 6."""
     return 3 if max(abs(e[0]), abs(e[1]), abs(e[5])) < 1e-9 else 6
+
+
+def _chi2_text(p: float, quantile: float) -> str:
+    """How a reason names a χ²(6) quantile: its probability and its value."""
+    return f"χ²(6, {p:.12g})={quantile:.1f}"
 
 
 def _who(c: Candidate) -> str:
