@@ -144,6 +144,16 @@ class ConsistencyConfig(BaseModel):
                               "closures, as without it (158 while what weak gates had rejected was judged again at the "
                               "clean gate: :meth:`ConsistencyVerifier._regate_rejected`). It costs manhattan random "
                               "10 % 8 true closures (recall 0.9667 -> 0.9626, ATE 0.859 -> 0.853 m).")
+    tail_odds: float = Field(default=1.0, ge=0, description="Outside a clean stream, every test is still taken at "
+                             "the clean quantiles while the strict gate's near misses look like true closures' tails: "
+                             "strong first gates (prediction/measurement variance within ``weak_gate_ratio``) in "
+                             "the shoulder, d²/σ0² in (clean gate, ``tail_shoulder`` × clean gate], number at most "
+                             "this many per strong first gate in the band between the strict and the clean gate, "
+                             "among the last ``contamination_window`` (and ``tail_min`` in the band at least); 0, or "
+                             "``clean_odds`` 0: never. See :attr:`ConsistencyVerifier.tail_clean`.")
+    tail_shoulder: float = Field(default=16.0, gt=1, description="Upper end of the shoulder (``tail_odds``), in "
+                                 "clean gates.")
+    tail_min: int = Field(default=3, ge=1, description="Strong first gates in the band before the tails can open.")
     contamination_window: int = Field(default=2000, ge=1, description="First gates the stream's contamination is "
                                       "read over.")
     contamination_min: int = Field(default=200, ge=1, description="First gates before a stream can be clean.")
@@ -314,12 +324,16 @@ class ConsistencyVerifier(Verifier):
         self.config = config or ConsistencyConfig()
         self._strict = (self.config.gate_probability, self.config.retract_probability)
         self._clean = (self.config.clean_gate_probability, self.config.clean_retract_probability)
+        self._clean_gates = tuple(float(chi2.ppf(p, 6)) for p in self._clean)
         self._gate_p, self._retract_p = self._strict
         self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
         self.retract_gate = self.strict_retract = float(chi2.ppf(self.config.retract_probability, 6))
         self._default_parameter = make_kernel(None, self.config.default_kernel)[1]  # what _kernel widens from
         self._first_gates: list[bool] = []  # failed the strict gate, per new candidate: the stream's contamination
         self._failed_first = 0  # ... of them True
+        # per new candidate: 1 a strong first gate in the band, 2 in the shoulder, else 0 (tail_clean); and counts
+        self._tails: list[int] = []
+        self._tail_counts = [0, 0, 0]
         self._clean_z = float(norm.ppf(self.config.clean_confidence))
         self._regated_threshold: float | None = None  # gate·σ0² at the last _regate_rejected
         self._entries: dict[int, _Entry] = {}
@@ -374,11 +388,14 @@ class ConsistencyVerifier(Verifier):
                               "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
                               "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(),
-                              "_regated_threshold": None, "_first_gates": [], "_gate_p": self._strict[0],
+                              "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
                               "_group_by_edge": ((), {})})
         self._failed_first = sum(self._first_gates)
+        # checkpoints before the tail measure: their first gates count as neither band nor shoulder
+        self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
+        self._tail_counts = [self._tails.count(k) for k in range(3)]
         # checkpoints before the clean gate kept pair verdicts, not d²: a verdict stays what it was
         self._pairs = {k: (0.0 if v else math.inf) if isinstance(v, bool) else v for k, v in self._pairs.items()}
 
@@ -387,15 +404,14 @@ class ConsistencyVerifier(Verifier):
         out: list[Decision] = []
         strong: list[tuple[int, float, float]] = []
         for c in candidates:
-            cov = _covariance(c.noise_model)
-            entry = self._entries[c.index] = _Entry(c, cov, np.linalg.inv(cov), Status.PENDING, self._reviews)
+            entry = self._entries[c.index] = _Entry(c, *_moments(c.noise_model), Status.PENDING, self._reviews)
             entry.reviews = 1
             _, S, d2 = self.innovation(c, view)
             # counted only once σ0² has settled below 1: else the gate may be blind to what the stated covariances
             # overstate
-            if self.config.clean_odds and self.settled and self.variance_factor < 1.0:
-                self._count_first_gate(d2 > self.strict_gate)
             ratio = self._ratio(entry, S) if d2 <= self.gate else float("inf")
+            if self.config.clean_odds and self.settled and self.variance_factor < 1.0:
+                self._count_first_gate(d2 > self.strict_gate, self._tail_of(entry, S, d2, ratio))
             gate = self._gate_of(ratio)
             entry.gated = (self._paths.version, d2, ratio)
             conflict = self._conflict_d2(entry, d2)
@@ -448,16 +464,49 @@ class ConsistencyVerifier(Verifier):
             1 + z * z / n)
         return upper <= self.config.clean_odds / (1 + self.config.clean_odds)
 
-    def _count_first_gate(self, failed: bool) -> None:
+    @property
+    def tail_clean(self) -> bool:
+        """The strict gate's near misses are true closures' tails, not false closures: among the last
+        ``contamination_window`` new candidates (counted as for :attr:`clean`), strong first gates just beyond the
+        clean gate (the shoulder) number at most ``tail_odds`` per strong first gate between the two gates (the
+        band the clean gate opens). False claims spread over a wide d² range, so they fill the shoulder about as
+        much as the band; true closures' heavy tails fill the band alone. A weak gate stays strict either way
+        (:meth:`_gate_of`). Measured over whole streams at the strict quantiles (seed 1, band / shoulder at 16 clean
+        gates): intel random 50 % 10 true / 1 true, local 500 % 7 true / 1 true + 1 false; manhattan local 500 %
+        1 true + 2 false / 12 false, random 500 % 1 true / 2 false; garage local 100 % and random 500 %, sphere2500
+        random 1000 none in either."""
+        band, shoulder = self._tail_counts[1], self._tail_counts[2]
+        return bool(self.config.tail_odds) and len(self._tails) >= self.config.contamination_min and (
+            band >= self.config.tail_min and shoulder <= self.config.tail_odds * band)
+
+    def _tail_of(self, entry: _Entry, S: np.ndarray, d2: float, ratio: float) -> int:
+        """1 for a strong first gate in the band, 2 in the shoulder (:attr:`tail_clean`), else 0."""
+        clean_gate = self._clean_gates[0]
+        if d2 <= self.strict_gate or d2 > self.config.tail_shoulder * clean_gate:
+            return 0
+        if math.isinf(ratio):  # not computed beyond the gate in force: S ≤ (1 + weak_gate_ratio)·R, a Cholesky away
+            try:
+                np.linalg.cholesky((1.0 + self.config.weak_gate_ratio) * entry.R - S)
+            except np.linalg.LinAlgError:
+                return 0
+        elif ratio > self.config.weak_gate_ratio:
+            return 0
+        return 1 if d2 <= clean_gate else 2
+
+    def _count_first_gate(self, failed: bool, tail: int) -> None:
         self._first_gates.append(failed)
         self._failed_first += failed
+        self._tails.append(tail)
+        self._tail_counts[tail] += 1
         if len(self._first_gates) > self.config.contamination_window:
             self._failed_first -= self._first_gates.pop(0)
+            self._tail_counts[self._tails.pop(0)] -= 1
 
     def _set_mode(self) -> None:
-        """Gate (and test pairs) and retract at the clean quantiles while the stream is clean, else at the strict
-        ones. The strict gate counts the failures, so the mode does not feed its own measure."""
-        probabilities = self._clean if self.clean else self._strict
+        """Gate and retract at the clean quantiles while the stream is clean or its near misses are tails
+        (:attr:`tail_clean`), else at the strict ones (the pairwise test is always strict). The strict gate counts
+        the failures and places the band, so the mode does not feed its own measures."""
+        probabilities = self._clean if self.clean or self.tail_clean else self._strict
         if probabilities != (self._gate_p, self._retract_p):
             self._gate_p, self._retract_p = probabilities
             self.gate, self.retract_gate = (float(chi2.ppf(p, 6)) for p in probabilities)
@@ -1405,20 +1454,27 @@ def _who(c: Candidate) -> str:
     return f"{spec.from_}->{spec.to} ({spec.source}{score})"
 
 
-#: Covariances by the bytes of their noise model's R: a stream's odometry shares a few noise models, and the
-#: inversion costs more than the lookup. Read-only arrays, shared by the factors that have them.
-_COVARIANCES: dict[bytes, np.ndarray] = {}
+#: Covariances and their inverses by the bytes of their noise model's R: a stream's factors share a few noise
+#: models, and the inversions cost more than the lookup. Read-only arrays, shared by the factors that have them.
+_COVARIANCES: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _covariance(noise: gtsam.noiseModel.Base) -> np.ndarray:
+    return _moments(noise)[0]
+
+
+def _moments(noise: gtsam.noiseModel.Base) -> tuple[np.ndarray, np.ndarray]:
+    """``(Σ, Σ⁻¹)`` of a Gaussian noise model (of a robust one's Gaussian)."""
     if isinstance(noise, gtsam.noiseModel.Robust):
         noise = noise.noise()
     R = noise.R()
     key = R.tobytes()
-    cov = _COVARIANCES.get(key)
-    if cov is None:
+    moments = _COVARIANCES.get(key)
+    if moments is None:
         if len(_COVARIANCES) >= 4096:
             _COVARIANCES.clear()
-        cov = _COVARIANCES[key] = np.linalg.inv(R.T @ R)
-        cov.flags.writeable = False
-    return cov
+        cov = np.linalg.inv(R.T @ R)
+        moments = _COVARIANCES[key] = (cov, np.linalg.inv(cov))
+        for m in moments:
+            m.flags.writeable = False
+    return moments

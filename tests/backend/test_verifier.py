@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import gtsam
 import numpy as np
@@ -739,9 +740,9 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
     counted_unsettled = []
     count = verifier._count_first_gate
 
-    def record(failed: bool) -> None:  # σ0² from fewer closures may be blind (garage random 500 %)
+    def record(failed: bool, tail: int) -> None:  # σ0² from fewer closures may be blind (garage random 500 %)
         counted_unsettled.append(not verifier.settled)
-        count(failed)
+        count(failed, tail)
 
     verifier._count_first_gate = record
     clean = _run(batches, verifier)
@@ -756,27 +757,80 @@ def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_i
         assert sum(v != "accepted" for k, v in status.items() if outliers.is_true(k)) == missed
 
 
-def test_a_contaminated_stream_stays_at_the_strict_quantiles(shared_datasets):
+def test_a_contaminated_stream_whose_near_misses_are_tails_is_gated_at_the_clean_quantiles(shared_datasets):
     """intel, random 100 %, seed 1: about one new candidate in two fails its first gate, so the stream is never
-    clean, and it is judged exactly as with the clean quantiles turned off."""
+    clean. But its strong first gates just beyond the clean gate (the shoulder) are fewer than those between the
+    strict and the clean gate (the band: true closures' tails), so the tails open the clean quantiles, and every
+    true closure stands (measured: the tails open with 3 in the band and none in the shoulder, 475 first gates
+    in, and the stream ends with 10 and 1). Without the tail measure (``tail_odds`` 0) the stream is
+    judged exactly as with the clean quantiles turned off, and 3 true closures are lost."""
     from backend import catalogue
 
     graph = catalogue.load_graph("intel")
     batches, _ = outliers.labelled_stream(graph, "random", 1.0, 1)
-    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
-    modes = []
-    set_mode = verifier._set_mode
+    results = {}
+    for name, config in (("tails", ConsistencyConfig()), ("no tails", ConsistencyConfig(tail_odds=0)),
+                         ("strict", ConsistencyConfig(clean_odds=0))):
+        verifier = ConsistencyVerifier(config)
+        modes = []
+        set_mode = verifier._set_mode
 
-    def record() -> None:
-        set_mode()
-        modes.append(verifier.gate)
-
-    verifier._set_mode = record
-    session = _run(batches, verifier)
-    assert modes and set(modes) == {verifier.strict_gate}
-    strict = _run(batches, ConsistencyVerifier(ConsistencyConfig(clean_odds=0)))
+        def record(verifier=verifier, set_mode=set_mode, modes=modes) -> None:
+            set_mode()
+            modes.append((verifier.clean, verifier.tail_clean, verifier.gate))
+        verifier._set_mode = record
+        results[name] = (_run(batches, verifier), modes)
+    session, modes = results["tails"]
+    assert not any(clean for clean, _, _ in modes)
+    assert any(tails for _, tails, _ in modes) and modes[-1][1]
+    assert all(gate == pytest.approx(63.2, abs=0.05) for _, tails, gate in modes if tails)
+    band, shoulder = session.verifier._tail_counts[1:]
+    assert band >= 3 and shoulder <= band
+    session, modes = results["no tails"]
+    assert modes and {gate for _, _, gate in modes} == {session.verifier.strict_gate}
+    strict = results["strict"][0]
     assert [(d.id, d.status, d.reason) for d in session.decisions] == [
         (d.id, d.status, d.reason) for d in strict.decisions]
+    for session, missed in ((results["tails"][0], 0), (strict, 3)):
+        status = _status(session)
+        assert not [k for k, v in status.items() if outliers.is_false(k) and v == "accepted"]
+        assert sum(v != "accepted" for k, v in status.items() if outliers.is_true(k)) == missed
+
+
+def test_the_tails_open_the_clean_quantiles_only_while_the_shoulder_is_no_fuller_than_the_band():
+    """False claims spread over a wide range of d², so where they reach the gate they fill the shoulder (d²/σ0²
+    beyond the clean gate, up to ``tail_shoulder`` clean gates) as much as the band: measured on manhattan local
+    500 % (seed 1), 2 false and 1 true strong first gates in the band against 12 false in the shoulder. Weak gates
+    are not counted (any claim passes a weak gate), nor the first gates beyond the shoulder."""
+    verifier = ConsistencyVerifier()
+    clean_gate = float(chi2.ppf(verifier.config.clean_gate_probability, 6))
+    entry = SimpleNamespace(R=np.eye(6))
+    strong, weak = np.eye(6) * 2.0, np.eye(6) * 30.0  # prediction/measurement variance 1 and 29
+    assert verifier._tail_of(entry, strong, 20.0, float("inf")) == 0  # passes the strict gate
+    assert verifier._tail_of(entry, strong, 40.0, float("inf")) == 1
+    assert verifier._tail_of(entry, weak, 40.0, float("inf")) == 0
+    assert verifier._tail_of(entry, strong, 2 * clean_gate, float("inf")) == 2
+    assert verifier._tail_of(entry, strong, 17 * clean_gate, float("inf")) == 0
+    for tail in [0] * 300 + [1] * 3 + [2] * 3:
+        verifier._count_first_gate(True, tail)
+    verifier._set_mode()
+    assert verifier.tail_clean and not verifier.clean and verifier.gate == pytest.approx(clean_gate)
+    verifier._count_first_gate(True, 2)
+    verifier._set_mode()
+    assert not verifier.tail_clean and verifier.gate == verifier.strict_gate
+    few = ConsistencyVerifier()
+    for tail in [0] * 300 + [1] * 2:
+        few._count_first_gate(True, tail)
+    assert not few.tail_clean  # tail_min: 3 in the band at least
+    window = ConsistencyVerifier(ConsistencyConfig(contamination_window=250))
+    for tail in [1] * 3 + [0] * 250:
+        window._count_first_gate(True, tail)
+    assert window._tail_counts == [250, 0, 0] and not window.tail_clean
+    state = window.export_state()
+    del state["_tails"]  # a checkpoint from before the tail measure
+    restored = ConsistencyVerifier(ConsistencyConfig(contamination_window=250))
+    restored.restore_state(state)
+    assert len(restored._tails) == len(restored._first_gates) and restored._tail_counts == [250, 0, 0]
 
 
 def test_a_checkpoint_of_pair_verdicts_restores_them_as_they_were():
