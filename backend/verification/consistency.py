@@ -324,7 +324,7 @@ class ConsistencyVerifier(Verifier):
         self.config = config or ConsistencyConfig()
         self._strict = (self.config.gate_probability, self.config.retract_probability)
         self._clean = (self.config.clean_gate_probability, self.config.clean_retract_probability)
-        self._clean_gates = tuple(float(chi2.ppf(p, 6)) for p in self._clean)
+        self._clean_quantiles = tuple(float(chi2.ppf(p, 6)) for p in self._clean)  # (gate, retraction)
         self._gate_p, self._retract_p = self._strict
         self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
         self.retract_gate = self.strict_retract = float(chi2.ppf(self.config.retract_probability, 6))
@@ -481,7 +481,7 @@ class ConsistencyVerifier(Verifier):
 
     def _tail_of(self, entry: _Entry, S: np.ndarray, d2: float, ratio: float) -> int:
         """1 for a strong first gate in the band, 2 in the shoulder (:attr:`tail_clean`), else 0."""
-        clean_gate = self._clean_gates[0]
+        clean_gate = self._clean_quantiles[0]
         if d2 <= self.strict_gate or d2 > self.config.tail_shoulder * clean_gate:
             return 0
         if math.isinf(ratio):  # not computed beyond the gate in force: S ≤ (1 + weak_gate_ratio)·R, a Cholesky away
@@ -506,10 +506,11 @@ class ConsistencyVerifier(Verifier):
         """Gate and retract at the clean quantiles while the stream is clean or its near misses are tails
         (:attr:`tail_clean`), else at the strict ones (the pairwise test is always strict). The strict gate counts
         the failures and places the band, so the mode does not feed its own measures."""
-        probabilities = self._clean if self.clean or self.tail_clean else self._strict
+        clean = self.clean or self.tail_clean
+        probabilities = self._clean if clean else self._strict
         if probabilities != (self._gate_p, self._retract_p):
             self._gate_p, self._retract_p = probabilities
-            self.gate, self.retract_gate = (float(chi2.ppf(p, 6)) for p in probabilities)
+            self.gate, self.retract_gate = self._clean_quantiles if clean else (self.strict_gate, self.strict_retract)
 
     def review(self, view: SessionView) -> list[Decision]:
         self._reviews += 1
