@@ -359,6 +359,8 @@ class ConsistencyVerifier(Verifier):
         self._next_group = 0
         self._dependents: dict[int, list[int]] = {}  # group -> closures whose gate leaned on it
         self._indirect: dict[int, list[int]] = {}  # group -> closures whose gate leaned on its dependents
+        self._lean_changes = 0  # bumps when a group, its dependents or indirect dependents change: _leaning's cache
+        self._through: tuple[int, dict[int, tuple[int, _Entry]]] = (-1, {})  # (_lean_changes, by edge): _leaning's
         # groups confirmed before σ0² settled: id -> (review accepted, members, dependents), judged once more then
         self._early: dict[int, tuple[int, list[int], list[int]]] = {}
         # every group confirmed, the same way: re-opened when a later group fits only without it (_appeal)
@@ -391,7 +393,7 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {})})
+                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -836,8 +838,10 @@ class ConsistencyVerifier(Verifier):
             entry.leans, indirect = self._leaning(entry)  # strong only thanks to a provisional group: falls with it
             if entry.leans is not None:
                 self._dependents.setdefault(entry.leans, []).append(entry.candidate.index)
+                self._lean_changes += 1
             elif indirect is not None:
                 self._indirect.setdefault(indirect, []).append(entry.candidate.index)
+                self._lean_changes += 1
         kernel = self._kernel(entry)
         c = entry.candidate
         behind = "no robust kernel" if kernel.parameter is None else f"a {kernel.name} kernel (k={kernel.parameter:g})"
@@ -860,6 +864,7 @@ class ConsistencyVerifier(Verifier):
                 return group
         group = self._next_group = self._next_group + 1
         self._groups[group] = (self._reviews, [])
+        self._lean_changes += 1
         return group
 
     @property
@@ -887,9 +892,16 @@ class ConsistencyVerifier(Verifier):
         group = _first_on(path, self._group_by_edge[1])
         if group is not None:
             return group, None
-        through = {e: g for g in self._groups
-                   for e in self._live_edges(self._dependents.get(g, []) + self._indirect.get(g, []))}
-        return None, _first_on(path, through)
+        # by graph edge, the group and entry of each dependent (direct or indirect), live or not: rebuilt only when
+        # a group's dependents change, where a map of the live ones was rebuilt at every acceptance (measured on
+        # intel random 500 %: 0.18 s of the verifier's 2.7)
+        if self._through[0] != self._lean_changes:
+            self._through = (self._lean_changes, {
+                e.edge: (g, e) for g in self._groups for e in (self._entries[i] for i in (
+                    self._dependents.get(g, []) + self._indirect.get(g, []))) if e.edge is not None})
+        through = self._through[1]
+        return None, next((through[e][0] for e in path if e in through and through[e][1].status is Status.ACCEPTED),
+                          None)
 
     def _provisional_edges(self) -> list[int]:
         """The graph edges of every provisional group and of the closures that leaned on one."""
@@ -962,6 +974,7 @@ class ConsistencyVerifier(Verifier):
             best = min(alone[g] for g in alone if g not in refuted)
             refuted |= {g for g in conflicted if alone[g] - best > self.config.hypothesis_margin}
         changes: list[Decision] = []
+        self._lean_changes += 1  # groups refuted or confirmed below leave _groups with their dependents
         for group in sorted(refuted):
             since, members = self._groups.pop(group)
             why = (f"refuted by the measurements without provisional groups: median d²/σ0²={alone[group]:.1f} (best "
@@ -1026,6 +1039,7 @@ class ConsistencyVerifier(Verifier):
                 self._entries[i].leans = group
             self._groups[group] = (since, live)
             self._dependents[group] = leaning
+            self._lean_changes += 1
             self._reopened.add(group)
 
     def _stray_gate(self, strict: bool) -> tuple[float, str]:
