@@ -83,7 +83,12 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    at the strict gate whichever quantiles are in force, so a clean stream does not read cleaner for being judged as
    one, and only once σ0² has settled (``settled_min_samples``) below 1: before, the gate may be blind to what the
    stated covariances overstate (garage random 500 %: σ0² read 0.93-1.0 before it settled, 1,000x above where it
-   settles, and the strict gate passed nearly every false candidate).
+   settles, and the strict gate passed nearly every false candidate). A stream that is not clean is judged the same
+   way while the strict gate's near misses look like true closures' tails (``tail_odds``,
+   :attr:`ConsistencyVerifier.tail_clean`): strong first gates just beyond the clean gate are no more than those
+   between the two gates, which false claims, spread over a wide d² range, would fill alike (intel 50 % and more:
+   every true closure stands, ATE 5.2 -> 0.1 mm; manhattan's, garage's, sphere2500's and w10000's rows decide as
+   before).
 
 A front-end's ``score`` and ``source`` are quoted in the reasons but never change the rules.
 """
