@@ -275,10 +275,19 @@ def between_jacobians(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tup
                                                                                       np.ndarray]:
     """``(e, H_a, H_b)``: ``e = Log(z⁻¹ T_a⁻¹ T_b)`` and its derivatives for right perturbations
     ``T ← T·Exp(δ)`` (GTSAM's convention): ``H_a = -J_r⁻¹(e)·Ad(h⁻¹)``, ``H_b = J_r⁻¹(e)``, ``h = T_a⁻¹T_b``."""
+    e, h, Jinv = _between_error(T_a, T_b, z)
+    return e, _jacobian_a(h, Jinv), Jinv
+
+
+def _between_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[np.ndarray, gtsam.Pose3, np.ndarray]:
+    """``(e, h, H_b)`` of :func:`between_jacobians`: what a test that needs no ``H_a`` (a path bound) takes."""
     h = T_a.between(T_b)
     e = gtsam.Pose3.Logmap(z.between(h))
-    Jinv = gtsam.Pose3.LogmapDerivative(e)
-    return e, -Jinv @ h.inverse().AdjointMap(), Jinv
+    return e, h, gtsam.Pose3.LogmapDerivative(e)
+
+
+def _jacobian_a(h: gtsam.Pose3, H_b: np.ndarray) -> np.ndarray:
+    return -H_b @ h.inverse().AdjointMap()
 
 
 @dataclass
@@ -300,7 +309,9 @@ class _Entry:
     leans: int | None = None  # accepted on a strong gate whose path ran through this provisional group
     refined: bool = False  # its weak gate re-taken with the exact joint marginal (refine_weak)
     rivals: tuple[int, ...] = ()  # the closures of its batch that won over it (pairwise inconsistent)
-    weak: bool = False  # its latest gate rejection was behind a weak gate: judged again at the strict quantile
+    weak: bool | None = False  # its latest gate rejection was behind a weak gate: judged again at the strict
+    # quantile (None: not known yet, ``first_S`` tells)
+    first_S: np.ndarray | None = None  # the innovation covariance of a rejection whose gate power is not known yet
 
     @cached_property
     def Z(self) -> np.ndarray:
@@ -348,6 +359,7 @@ class ConsistencyVerifier(Verifier):
         self._poses: dict[int, gtsam.Pose3] = {}
         # PCM verdict of a pair, 0 or inf (older checkpoints: its d²), tested at the strict gate
         self._pairs: dict[tuple[int, int], float] = {}
+        self._rows: dict[int, tuple[set[int], set[int]]] | None = {}  # _pair_rows: derived from _pairs
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._status_changes = 0
@@ -387,7 +399,7 @@ class ConsistencyVerifier(Verifier):
     def export_state(self) -> dict:
         state = dict(self.__dict__)
         state["_view"], state["_poses"], state["_marginals"], state["_sorted_window"] = None, {}, {}, None
-        state["_stacked"] = None
+        state["_stacked"], state["_rows"] = None, None
         return state
 
     def restore_state(self, state: object) -> None:
@@ -398,7 +410,7 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0})
+                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0, "_rows": None})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -427,9 +439,13 @@ class ConsistencyVerifier(Verifier):
                 self._pending.append(c.index)
                 self._set(entry, Status.PENDING, self._conflict_reason(c, d2, conflict))
             elif d2 > gate[0]:
+                unknown = None
                 if math.isinf(ratio) and entry.raw_d2 <= self.gate:  # σ0² could turn it: its gate's power counts
-                    ratio = self._ratio(entry, S)
-                self._reject(entry, d2, ratio)
+                    if self.gate == self.strict_gate:  # the reason names this gate at any power: wanted later if at all
+                        unknown = S
+                    else:
+                        ratio = self._ratio(entry, S)
+                self._reject(entry, d2, ratio, unknown)
             elif ratio <= self.config.weak_gate_ratio:
                 strong.append((c.index, d2, ratio))
             else:
@@ -492,8 +508,11 @@ class ConsistencyVerifier(Verifier):
         if d2 <= self.strict_gate or d2 > self.config.tail_shoulder * clean_gate:
             return 0
         if math.isinf(ratio):  # not computed beyond the gate in force: S ≤ (1 + weak_gate_ratio)·R, a Cholesky away
+            M = (1.0 + self.config.weak_gate_ratio) * entry.R - S
+            if M.diagonal().min() <= 0.0:  # where Cholesky fails at once (most weak gates)
+                return 0
             try:
-                np.linalg.cholesky((1.0 + self.config.weak_gate_ratio) * entry.R - S)
+                np.linalg.cholesky(M)
             except np.linalg.LinAlgError:
                 return 0
         elif ratio > self.config.weak_gate_ratio:
@@ -607,7 +626,7 @@ class ConsistencyVerifier(Verifier):
         if view is not None and view is not self._view:
             self._begin(view)
         T_a, T_b = self._pose(c.key_from), self._pose(c.key_to)
-        e, Ha, Hb = between_jacobians(T_a, T_b, c.T_from_to)
+        e, h, Hb = _between_error(T_a, T_b, c.T_from_to)
         entry = self._entries[c.index]
         mode = "joint" if exact else self.config.covariance
         S = None
@@ -625,11 +644,11 @@ class ConsistencyVerifier(Verifier):
         if S is None and mode == "joint" and self._view.predicted_pose(c.key_from) is None and \
                 self._view.predicted_pose(c.key_to) is None:
             P = self._view.joint_marginal_covariance(c.key_from, c.key_to)
-            H = np.hstack([Ha, Hb])
+            H = np.hstack([_jacobian_a(h, Hb), Hb])
             S = H @ P @ H.T + entry.R
         if S is None:
             later = max(c.key_from, c.key_to)
-            H = Hb if later == c.key_to else Ha
+            H = Hb if later == c.key_to else _jacobian_a(h, Hb)
             S = H @ self._marginal(later) @ H.T + entry.R
         raw = mahalanobis2_one(e, S)
         entry.raw_d2, entry.dof = raw, _dof(e)
@@ -727,10 +746,13 @@ class ConsistencyVerifier(Verifier):
         quantile, p = gate
         return f"{_who(c)}: {self._d2_text(d2)} > {_chi2_text(p, quantile)} against the current estimate"
 
-    def _reject(self, entry: _Entry, d2: float, ratio: float) -> Decision | None:
+    def _reject(self, entry: _Entry, d2: float, ratio: float, unknown: np.ndarray | None = None
+                ) -> Decision | None:
         """Reject a candidate the gate of its power (``ratio``, :meth:`_gate_of`) refuses; it is judged again if σ0²
-        rises until its d² would pass that gate (:meth:`_regate_rejected`)."""
-        entry.weak = ratio > self.config.weak_gate_ratio
+        rises until its d² would pass that gate (:meth:`_regate_rejected`). With its innovation covariance
+        ``unknown`` instead of its power, the power is computed when that needs it (:meth:`_weak`)."""
+        entry.first_S = unknown
+        entry.weak = None if unknown is not None else ratio > self.config.weak_gate_ratio
         gate = self._gate_of(ratio)
         decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2, gate))
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1) at today's gate
@@ -754,9 +776,16 @@ class ConsistencyVerifier(Verifier):
             return
         pending = set(self._pending)  # requeued since (_requeue_rejected): judged again already
         again = [i for i in self._gate_rejected if i not in pending and self._entries[i].raw_d2 /
-                 self.variance_factor <= (self.strict_gate if self._entries[i].weak else self.gate)]
+                 self.variance_factor <= (self.strict_gate if self._weak(self._entries[i]) else self.gate)]
         self._gate_rejected.difference_update(again)
         self._requeue(again)
+
+    def _weak(self, entry: _Entry) -> bool:
+        """Whether a gate rejection was behind a weak gate (its power computed on first need, :meth:`decide`)."""
+        if entry.weak is None:
+            entry.weak = self._ratio(entry, entry.first_S) > self.config.weak_gate_ratio
+            entry.first_S = None
+        return entry.weak
 
     def _judge_pending(self) -> list[Decision]:
         changes: list[Decision | None] = []
@@ -1284,11 +1313,35 @@ class ConsistencyVerifier(Verifier):
         S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
         return mahalanobis2(np.array(e), S)
 
+    def _pair_rows(self) -> dict[int, tuple[set[int], set[int]]]:
+        """The cached pairs by their first candidate ``a``: ``(every b of a pair (a, b), those that passed)``, so
+        that :meth:`_max_clique` finds a pool's untested pairs and its adjacency by set operations (garage's pools
+        hold up to ``max_pool`` + ``max_support`` candidates, searched at most reviews). Built from ``_pairs``
+        on first need, kept with it."""
+        if self._rows is None:
+            self._rows = {}
+            for (a, b), d2 in self._pairs.items():
+                self._row_add(a, b, d2)
+        return self._rows
+
+    def _row_add(self, a: int, b: int, d2: float) -> None:
+        tested, passed = self._rows.setdefault(a, (set(), set()))  # type: ignore[union-attr]
+        tested.add(b)
+        if d2 <= self.strict_gate:
+            passed.add(b)
+
     def _max_clique(self, indices: list[int]) -> list[int]:
+        """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
+        pool's order (positions as bits)."""
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
-        missing = [(cands[p], cands[q]) for p in range(n) for q in range(p + 1, n)
-                   if (cands[p].index, cands[q].index) not in self._pairs]
+        at: dict[int, list[int]] = {}  # positions of each candidate in the pool
+        for k, i in enumerate(indices):
+            at.setdefault(i, []).append(k)
+        pool, rows = set(at), self._pair_rows()
+        untested = sorted((p, q) for p, a in enumerate(indices)
+                          for b in (pool - rows[a][0] if a in rows else pool) for q in at[b] if q > p)
+        missing = [(cands[p], cands[q]) for p, q in untested]
         # Pair results are cached: the estimate each was first tested on decides it. Known: the cache is keyed in
         # the order a search meets a pair, and a review's pool (pending first, then support) can meet a batch's pair
         # reversed and test it again on a newer estimate. Keyed in one order (measured on garage, seed 1): local
@@ -1298,28 +1351,33 @@ class ConsistencyVerifier(Verifier):
             for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
                 # the verdict in two shared floats (the pairwise test is always strict): the cache holds millions
                 # of pairs on garage 500 %
-                self._pairs[(i.index, j.index)] = 0.0 if d2 <= self.strict_gate else math.inf
-        adj: list[set[int]] = [set() for _ in range(n)]
-        for p in range(n):
-            for q in range(p + 1, n):
-                if self._pairs[(cands[p].index, cands[q].index)] <= self.strict_gate:
-                    adj[p].add(q)
-                    adj[q].add(p)
+                verdict = self._pairs[(i.index, j.index)] = 0.0 if d2 <= self.strict_gate else math.inf
+                self._row_add(i.index, j.index, verdict)
+        adj = [0] * n  # bit q of adj[p]: the pair at positions p, q passed (as cached in pool order)
+        for p, a in enumerate(indices):
+            for b in (pool & rows[a][1] if a in rows else ()):
+                for q in at[b]:
+                    if q > p:
+                        adj[p] |= 1 << q
+                        adj[q] |= 1 << p
         best: list[int] = []
 
-        def expand(clique: list[int], options: list[int]) -> None:
+        def expand(clique: list[int], options: int) -> None:
             nonlocal best
-            if len(clique) + len(options) <= len(best):
+            size = options.bit_count()
+            if len(clique) + size <= len(best):
                 return
             if not options:
                 best = clique
                 return
-            for k, v in enumerate(options):
-                if len(clique) + len(options) - k <= len(best):
+            for k in range(size):  # options in ascending position
+                if len(clique) + size - k <= len(best):
                     return
-                expand(clique + [v], [u for u in options[k + 1:] if u in adj[v]])
+                v = (options & -options).bit_length() - 1
+                options &= options - 1  # what follows v
+                expand(clique + [v], options & adj[v])
 
-        expand([], list(range(n)))
+        expand([], (1 << n) - 1)
         return [indices[k] for k in best]
 
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:

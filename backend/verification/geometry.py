@@ -144,7 +144,7 @@ class _Entries:
 FIRST_RADIUS = 32.0
 
 
-def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np.ndarray, list]:
+def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np.ndarray, np.ndarray]:
     """Dijkstra from ``source`` bounded by a radius grown until ``target`` is settled; ``trees`` caches per source
     ``(dist, pred, radius)``."""
     cached = trees.get(source)
@@ -158,8 +158,8 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
         if np.isfinite(dist[target]) or radius == np.inf:
             break
         radius *= 4.0
-    trees[source] = (dist, pred.tolist(), radius)
-    return dist, trees[source][1]
+    trees[source] = (dist, pred, radius)  # walked a few steps at a time: cheaper than a list of every node
+    return dist, pred
 
 
 #: Graphs without some factors kept for reuse (each holds its shortest-path trees, at most MASKED_TREES).
@@ -224,16 +224,19 @@ class PathCovariance:
         self._csr: tuple[int, int, csr_matrix] | None = None
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trees_key: tuple[int, int] = (-1, -1)
+        # lightest paths found at (version, nodes built), by their ends: a closure's gate, calibration and conflict
+        # test walk the same path
+        self._walked: tuple[tuple[int, int], dict[tuple[int, int], list[tuple[int, int]]]] = ((-1, -1), {})
         # Graphs without some factors (a group check alternates between hidden sets: all groups, each group's
         # own), most recent first; and which of them each hidden set maps to at the current (version, factors).
         self._masked: list[_Masked] = []
         self._masked_for: tuple[tuple[int, int], dict[tuple[int, ...], _Masked]] = ((-1, -1), {})
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_factors": []}  # a cache of GTSAM objects, rebuilt on demand
+        return {**self.__dict__, "_factors": [], "_walked": ((-1, -1), {})}  # caches, rebuilt on demand
 
     def __setstate__(self, state: dict) -> None:
-        self.__dict__.update({**state, "_factors": []})
+        self.__dict__.update({**state, "_factors": [], "_walked": ((-1, -1), {})})
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -407,7 +410,7 @@ class PathCovariance:
         self._graph()
         return self._csr[1]
 
-    def _tree(self, source: int, target: int) -> tuple[np.ndarray, list]:
+    def _tree(self, source: int, target: int) -> tuple[np.ndarray, np.ndarray]:
         """Shortest-path tree from ``source``, grown until it holds ``target`` (or all it can reach)."""
         graph = self._graph(source + 1)
         key = (self.version, self._csr[1])
@@ -435,12 +438,21 @@ class PathCovariance:
 
     def _steps(self, a: int, b: int) -> list[tuple[int, int]] | None:
         """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``, as :meth:`_path` walks it."""
-        ends = self._ends(a, b, self._built())
+        built = self._built()
+        if self._walked[0] != (self.version, built):
+            self._walked = ((self.version, built), {})
+        walked = self._walked[1].get((a, b))
+        if walked is not None:
+            return walked
+        ends = self._ends(a, b, built)
         if ends is None:
             self._graph(max(a, b) + 1)  # a node off every chain: search the whole graph
             return self._path(a, b)
         qa, ea, qb, eb, met = ends
-        return _joined(ea, [] if met else self._path(qa, qb), eb, self._u, self._v)
+        steps = _joined(ea, [] if met else self._path(qa, qb), eb, self._u, self._v)
+        if steps is not None:
+            self._walked[1][(a, b)] = steps
+        return steps
 
     def _ends(self, a: int, b: int, built: int) -> tuple[int, list[int], int, list[int], bool] | None:
         """Where nodes ``a`` and ``b`` meet a graph of the first ``built`` nodes: ``(qa, edges a->qa, qb, edges
@@ -455,7 +467,7 @@ class PathCovariance:
             return qa, [e for e in ea if e not in common], qb, [e for e in eb if e not in common], True
         return qa, ea, qb, eb, False
 
-    def _path(self, a: int, b: int, tree: tuple[np.ndarray, list] | None = None,
+    def _path(self, a: int, b: int, tree: tuple[np.ndarray, np.ndarray] | None = None,
               pair: dict[tuple[int, int], int] | None = None) -> list[tuple[int, int]] | None:
         """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``."""
         dist, pred = tree or self._tree(b, a)
@@ -465,7 +477,7 @@ class PathCovariance:
         steps = []
         node = a
         while node != b:
-            parent = pred[node]
+            parent = int(pred[node])
             steps.append((pair[(node, parent)], node))
             node = parent
         return steps

@@ -1114,3 +1114,84 @@ def test_the_batch_test_refutes_false_groups_that_fit_closure_by_closure(shared_
     assert sum(outliers.is_false(k) and v == "accepted" for k, v in status.items()) <= 10
     trues = [v for k, v in status.items() if outliers.is_true(k)]
     assert sum(v == "accepted" for v in trues) >= 0.95 * len(trues)
+
+
+def _reference_max_clique(pairs: dict, indices: list[int], test, gate: float) -> list[int]:
+    """The clique search as first written (lists and one dict lookup per pair): the first largest clique in pool
+    order, testing the pairs the cache does not hold in that order."""
+    n = len(indices)
+    for p in range(n):
+        for q in range(p + 1, n):
+            if (indices[p], indices[q]) not in pairs:
+                pairs[(indices[p], indices[q])] = 0.0 if test(indices[p], indices[q]) <= gate else np.inf
+    adj = [{q for q in range(n) if q != p and pairs[(indices[min(p, q)], indices[max(p, q)])] <= gate}
+           for p in range(n)]
+    best: list[int] = []
+
+    def expand(clique: list[int], options: list[int]) -> None:
+        nonlocal best
+        if len(clique) + len(options) <= len(best):
+            return
+        if not options:
+            best = clique
+            return
+        for k, v in enumerate(options):
+            if len(clique) + len(options) - k <= len(best):
+                return
+            expand(clique + [v], [u for u in options[k + 1:] if u in adj[v]])
+
+    expand([], list(range(n)))
+    return [indices[k] for k in best]
+
+
+def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch):
+    """The clique search by bit sets over cached rows of pairs finds the clique, and tests and caches the pairs,
+    that the search over lists and per-pair lookups did: random pair verdicts, pools in any order (a pair met
+    reversed is tested again, as the cache is keyed in the order a search meets it), repeated candidates, and
+    pairs restored from an old checkpoint as d² (judged against the strict gate)."""
+    rng = np.random.default_rng(11)
+    d2 = {(i, j): float(rng.choice([1.0, 100.0], p=[0.7, 0.3])) for i in range(40) for j in range(40)}
+    monkeypatch.setattr(ConsistencyVerifier, "_pairs_d2",
+                        lambda self, pairs: np.array([d2[(i.index, j.index)] for i, j in pairs]))
+    verifier = ConsistencyVerifier()
+    old = {(int(i), int(j)): float(rng.choice([5.0, 50.0])) for i, j in rng.integers(0, 40, (60, 2))}
+    state = verifier.export_state()
+    state["_pairs"] = dict(old)
+    verifier.restore_state(state)
+    verifier._entries = {i: SimpleNamespace(candidate=SimpleNamespace(index=i)) for i in range(40)}
+    reference = dict(old)
+    for _ in range(60):
+        pool = [int(i) for i in rng.choice(40, int(rng.integers(1, 25)))]  # with repeats, in any order
+        want = _reference_max_clique(reference, pool, lambda i, j: d2[(i, j)], verifier.strict_gate)
+        assert verifier._max_clique(pool) == want
+        assert verifier._pairs == reference
+
+
+def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it():
+    """At the strict quantiles a gate rejection's reason names the strict gate at any gate power, so the power (an
+    eigenvalue problem) waits until σ0² or a clean stream could turn the rejection: then a strong gate is judged
+    again at the clean gate and a weak one only at the strict."""
+    import math
+
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    verifier = ConsistencyVerifier(ConsistencyConfig(clean_odds=0.25))
+    assert verifier.gate == verifier.strict_gate
+    verifier.variance_factor = 0.5
+    R = np.eye(6) * 0.01
+    for index, times in ((0, 2.0), (1, 21.0)):  # S = times·R: prediction/measurement variance 1 and 20
+        spec = SimpleNamespace(from_="r/0", to=f"r/{index + 1}", source="test", score=None)
+        entry = _Entry(SimpleNamespace(index=index, spec=spec), R, np.linalg.inv(R), Status.PENDING, 0)
+        entry.raw_d2 = 20.0  # d²/σ0² = 40: beyond the strict gate, within the clean one
+        verifier._entries[index] = entry
+        verifier._reject(entry, 40.0, math.inf, unknown=times * R)
+        assert entry.weak is None and entry.first_S is not None and "27.9" in entry.reason
+    assert verifier._gate_rejected == {0, 1}
+    verifier._first_gates, verifier._failed_first = [False] * 300, 0
+    verifier._set_mode()
+    assert verifier.clean and verifier.gate > 40.0
+    verifier._regate_rejected()
+    assert verifier._pending == [0] and verifier._gate_rejected == {1}
+    assert [verifier._entries[i].weak for i in (0, 1)] == [False, True]
+    assert all(verifier._entries[i].first_S is None for i in (0, 1))
