@@ -358,8 +358,10 @@ class ConsistencyVerifier(Verifier):
         self._marginals: dict[int, np.ndarray] = {}
         self._poses: dict[int, gtsam.Pose3] = {}
         # PCM verdict of a pair, 0 or inf (older checkpoints: its d²), tested at the strict gate
-        self._pairs: dict[tuple[int, int], float] = {}
-        self._rows: dict[int, tuple[set[int], set[int]]] | None = {}  # _pair_rows: derived from _pairs
+        # PCM verdicts, cached by a pair's first candidate a in the order a search met it: (every b of a pair (a, b)
+        # tested, those that passed the strict gate). Sets of candidates, not a map of pairs: garage 500 % caches
+        # millions, and a clique search finds a pool's untested pairs and its adjacency by set operations
+        self._pair_rows: dict[int, tuple[set[int], set[int]]] = {}
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
         self._status_changes = 0
@@ -399,7 +401,7 @@ class ConsistencyVerifier(Verifier):
     def export_state(self) -> dict:
         state = dict(self.__dict__)
         state["_view"], state["_poses"], state["_marginals"], state["_sorted_window"] = None, {}, {}, None
-        state["_stacked"], state["_rows"] = None, None
+        state["_stacked"] = None
         return state
 
     def restore_state(self, state: object) -> None:
@@ -410,13 +412,16 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0, "_rows": None})
+                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
         self._tail_counts = [self._tails.count(k) for k in range(3)]
-        # checkpoints before the clean gate kept pair verdicts, not d²: a verdict stays what it was
-        self._pairs = {k: (0.0 if v else math.inf) if isinstance(v, bool) else v for k, v in self._pairs.items()}
+        pairs = self.__dict__.pop("_pairs", None)
+        if pairs is not None:  # checkpoints before the rows kept a map of pairs: of verdicts, or of d² earlier
+            self._pair_rows = {}
+            for (a, b), v in pairs.items():
+                self._row_add(a, b, v if isinstance(v, bool) else v <= self.strict_gate)
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -858,8 +863,10 @@ class ConsistencyVerifier(Verifier):
 
     def _pair_ok(self, i: int, j: int) -> bool:
         """The cached PCM test of a pair, in either order, passed (untested: it does not)."""
-        d2 = self._pairs.get((i, j), self._pairs.get((j, i)))
-        return d2 is not None and d2 <= self.strict_gate
+        rows = self._pair_rows
+        if i in rows and j in rows[i][0]:  # the order a search met it first, as a search reads it
+            return j in rows[i][1]
+        return j in rows and i in rows[j][1]
 
     def _beaten(self, entry: _Entry) -> int:
         """How many of the closures that won over ``entry`` in its batch are still accepted: a strong gate does not
@@ -1313,22 +1320,11 @@ class ConsistencyVerifier(Verifier):
         S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
         return mahalanobis2(np.array(e), S)
 
-    def _pair_rows(self) -> dict[int, tuple[set[int], set[int]]]:
-        """The cached pairs by their first candidate ``a``: ``(every b of a pair (a, b), those that passed)``, so
-        that :meth:`_max_clique` finds a pool's untested pairs and its adjacency by set operations (garage's pools
-        hold up to ``max_pool`` + ``max_support`` candidates, searched at most reviews). Built from ``_pairs``
-        on first need, kept with it."""
-        if self._rows is None:
-            self._rows = {}
-            for (a, b), d2 in self._pairs.items():
-                self._row_add(a, b, d2)
-        return self._rows
-
-    def _row_add(self, a: int, b: int, d2: float) -> None:
-        tested, passed = self._rows.setdefault(a, (set(), set()))  # type: ignore[union-attr]
-        tested.add(b)
-        if d2 <= self.strict_gate:
-            passed.add(b)
+    def _row_add(self, a: int, b: int, passed: bool) -> None:
+        row = self._pair_rows.setdefault(a, (set(), set()))
+        row[0].add(b)
+        if passed:
+            row[1].add(b)
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
@@ -1338,7 +1334,7 @@ class ConsistencyVerifier(Verifier):
         at: dict[int, list[int]] = {}  # positions of each candidate in the pool
         for k, i in enumerate(indices):
             at.setdefault(i, []).append(k)
-        pool, rows = set(at), self._pair_rows()
+        pool, rows = set(at), self._pair_rows
         untested = sorted((p, q) for p, a in enumerate(indices)
                           for b in (pool - rows[a][0] if a in rows else pool) for q in at[b] if q > p)
         missing = [(cands[p], cands[q]) for p, q in untested]
@@ -1349,10 +1345,7 @@ class ConsistencyVerifier(Verifier):
         # tested again after a refutation or a solve, random 500 % held (0, 0.982) but local 500 % ran past 40 min.
         if missing:
             for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
-                # the verdict in two shared floats (the pairwise test is always strict): the cache holds millions
-                # of pairs on garage 500 %
-                verdict = self._pairs[(i.index, j.index)] = 0.0 if d2 <= self.strict_gate else math.inf
-                self._row_add(i.index, j.index, verdict)
+                self._row_add(i.index, j.index, bool(d2 <= self.strict_gate))  # the pairwise test is always strict
         adj = [0] * n  # bit q of adj[p]: the pair at positions p, q passed (as cached in pool order)
         for p, a in enumerate(indices):
             for b in (pool & rows[a][1] if a in rows else ()):

@@ -841,8 +841,10 @@ def test_a_checkpoint_of_pair_verdicts_restores_them_as_they_were():
     verifier.restore_state(state)
     assert verifier._pair_ok(2, 1) and not verifier._pair_ok(3, 4) and verifier._pair_ok(5, 6)
     assert not verifier._pair_ok(7, 8)
-    verifier.strict_gate = 10.0
-    assert not verifier._pair_ok(5, 6)
+    assert "_pairs" not in verifier.__dict__  # held as rows from then on
+    stricter = ConsistencyVerifier()
+    stricter.restore_state({**state, "strict_gate": 10.0})  # an older checkpoint's d² is judged at its strict gate
+    assert not stricter._pair_ok(5, 6) and stricter._pair_ok(1, 2)
 
 
 def test_the_pairwise_test_stays_strict_while_the_stream_is_clean():
@@ -1164,7 +1166,15 @@ def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch
         pool = [int(i) for i in rng.choice(40, int(rng.integers(1, 25)))]  # with repeats, in any order
         want = _reference_max_clique(reference, pool, lambda i, j: d2[(i, j)], verifier.strict_gate)
         assert verifier._max_clique(pool) == want
-        assert verifier._pairs == reference
+        rows: dict[int, tuple[set[int], set[int]]] = {}
+        for (a, b), v in reference.items():
+            row = rows.setdefault(a, (set(), set()))
+            row[0].add(b)
+            if v <= verifier.strict_gate:
+                row[1].add(b)
+        assert verifier._pair_rows == rows
+        assert all(verifier._pair_ok(b, a) == (reference.get((b, a), reference.get((a, b), np.inf))
+                                               <= verifier.strict_gate) for a, b in reference)
 
 
 def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it():
