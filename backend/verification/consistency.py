@@ -114,6 +114,7 @@ from backend.verification.base import Candidate, Decision, SessionView, Status, 
 from backend.verification.geometry import (
     PathCovariance,
     between_errors,
+    cycle_errors,
     mahalanobis2,
     mahalanobis2_one,
     pose_arrays,
@@ -1303,22 +1304,41 @@ class ConsistencyVerifier(Verifier):
         the χ² gate, with the covariance of both measurements (the estimate's own uncertainty along the cycle is
         neglected: for competing hypotheses of one edge it is zero). Not calibrated: neglecting that uncertainty
         makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
-        The poses are composed one pair at a time (GTSAM's Logmap beats numpy's on any stack); the covariances
-        and the solves, most of the cost, are stacked."""
-        est = self._pose
-        e, Ad_i, Ad_j = [], [], []
-        for i, j in pairs:
-            B = est(i.key_to).between(est(j.key_to))
-            A = est(j.key_from).between(est(i.key_from))
-            tail = B.compose(j.T_from_to.inverse()).compose(A)
-            e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
-            Ad_i.append(tail.inverse().AdjointMap())
-            Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
-        Ad_i, Ad_j = np.array(Ad_i), np.array(Ad_j)
+        The poses are composed pair by pair in GTSAM, or stacked in numpy from ``STACKED_PAIRS`` pairs on (the
+        same to 1e-13: the verdicts the same); the covariances and the solves are stacked."""
+        if len(pairs) >= STACKED_PAIRS:
+            e, Ad_i, Ad_j = self._stacked_cycles(pairs)
+        else:
+            est = self._pose
+            e, Ad_i, Ad_j = [], [], []
+            for i, j in pairs:
+                B = est(i.key_to).between(est(j.key_to))
+                A = est(j.key_from).between(est(i.key_from))
+                tail = B.compose(j.T_from_to.inverse()).compose(A)
+                e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
+                Ad_i.append(tail.inverse().AdjointMap())
+                Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
+            e, Ad_i, Ad_j = np.array(e), np.array(Ad_i), np.array(Ad_j)
         R_i = np.array([self._entries[i.index].R for i, _ in pairs])
         R_j = np.array([self._entries[j.index].R for _, j in pairs])
         S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
-        return mahalanobis2(np.array(e), S)
+        return mahalanobis2(e, S)
+
+    def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`cycle_errors` of many pairs, each pose's matrix taken once (a pool's pairs share them)."""
+        matrices: dict[int, np.ndarray] = {}
+
+        def T(key: int) -> np.ndarray:
+            m = matrices.get(key)
+            if m is None:
+                m = matrices[key] = self._pose(key).matrix()
+            return m
+
+        ends = np.array([(T(i.key_from), T(i.key_to), T(j.key_from), T(j.key_to)) for i, j in pairs])
+        Z_i = np.array([self._entries[i.index].Z for i, _ in pairs])
+        Z_j = np.array([self._entries[j.index].Z for _, j in pairs])
+        return cycle_errors(ends[:, 0], ends[:, 1], ends[:, 2], ends[:, 3], Z_i, Z_j)
 
     def _row_add(self, a: int, b: int, passed: bool) -> None:
         row = self._pair_rows.setdefault(a, (set(), set()))
@@ -1501,6 +1521,11 @@ def _spread(items: list, n: int) -> list:
     if len(items) <= n:
         return items
     return [items[int(round(k * (len(items) - 1) / (n - 1)))] for k in range(n)] if n > 1 else items[-1:]
+
+
+#: From this many pairs on, a pairwise test composes the cycles stacked in numpy instead of pair by pair in
+#: GTSAM (measured on 44 candidates' pairs: 842 against 598 µs for 170 pairs, 314 against 350 µs for 64).
+STACKED_PAIRS = 96
 
 
 @lru_cache(maxsize=16)

@@ -104,10 +104,41 @@ def between_errors(R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.nd
     t_ab = np.einsum("nji,nj->ni", R_a, t_b - t_a)
     R = R_zt @ R_ab
     t = np.einsum("nij,nj->ni", R_zt, t_ab - t_z)
+    return log_poses(R, t)
+
+
+def log_poses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """GTSAM's ``Pose3.Logmap`` of stacked poses: :func:`log_se3`, and GTSAM's own where that does not cover a
+    row."""
     e, uncovered = log_se3(R, t)
     for k in np.flatnonzero(uncovered):
         e[k] = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R[k]), t[k]))
     return e
+
+
+def inverse_transforms(T: np.ndarray) -> np.ndarray:
+    """Inverses of stacked 4x4 rigid transforms."""
+    R_t = np.swapaxes(T[:, :3, :3], 1, 2)
+    inverse = np.zeros_like(T)
+    inverse[:, :3, :3] = R_t
+    inverse[:, :3, 3] = -np.einsum("nij,nj->ni", R_t, T[:, :3, 3])
+    inverse[:, 3, 3] = 1.0
+    return inverse
+
+
+def cycle_errors(T_a_i: np.ndarray, T_b_i: np.ndarray, T_a_j: np.ndarray, T_b_j: np.ndarray, Z_i: np.ndarray,
+                 Z_j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCM's cycle through closures ``i: a_i -> b_i`` and ``j: a_j -> b_j`` (stacked 4x4: the estimate's poses of
+    their ends, their measurements ``Z``): ``e = Log(Z_i · tail)`` with ``tail = T̂(b_i→b_j) · Z_j⁻¹ · T̂(a_j→a_i)``,
+    and the adjoints that move right perturbations of ``Z_i`` and ``Z_j`` to the cycle's right end, ``Ad(tail⁻¹)``
+    and ``Ad(T̂(a_j→a_i)⁻¹ · Z_j)``: ``(e, Ad_i, Ad_j)``."""
+    A = inverse_transforms(T_a_j) @ T_a_i
+    tail = inverse_transforms(T_b_i) @ T_b_j @ inverse_transforms(Z_j) @ A
+    E = Z_i @ tail
+    back = inverse_transforms(tail)
+    J = inverse_transforms(A) @ Z_j
+    return (log_poses(E[:, :3, :3], E[:, :3, 3]), adjoints(back[:, :3, :3], back[:, :3, 3]),
+            adjoints(J[:, :3, :3], J[:, :3, 3]))
 
 
 class _Entries:

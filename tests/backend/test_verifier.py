@@ -577,9 +577,13 @@ class _PosesView:
         return start, []
 
 
-def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives():
+@pytest.mark.parametrize("stacked_from", [1, 10**9])  # cycles stacked in numpy, or composed pair by pair in GTSAM
+def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(monkeypatch, stacked_from):
     """PCM's d² of two closures: the cycle z_i · T(b_i→b_j) · z_j⁻¹ · T(a_j→a_i), its covariance propagated from
     both measurements' by numerical Jacobians; the stacked test equals the pairs one at a time."""
+    import backend.verification.consistency as consistency
+
+    monkeypatch.setattr(consistency, "STACKED_PAIRS", stacked_from)
     rng = np.random.default_rng(11)
     poses = {k: _random_pose(rng) for k in range(8)}
     ends = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 3), (1, 6), (5, 2)]
@@ -610,6 +614,34 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives():
         e = cycle(zero, zero)
         assert d2 == pytest.approx(float(e @ np.linalg.solve(S, e)), rel=0.05)  # first order in |e| ~ 0.02
         assert d2 == pytest.approx(verifier.pair_consistent(i, j)[1], rel=1e-12)
+
+
+def test_stacked_cycles_are_gtsams():
+    """PCM's cycles and their adjoints stacked in numpy agree with GTSAM's compositions pair by pair, on random
+    SE(3) from tiny rotations to rotations near π (where GTSAM's own Logmap takes over)."""
+    from backend.verification.geometry import cycle_errors
+
+    rng = np.random.default_rng(12)
+    rows, want = [], []
+    for scale in (1e-12, 1e-6, 0.1, 1.0, 3.0):
+        for _ in range(30):
+            a_i, b_i, a_j, b_j = (gtsam.Pose3.Expmap(np.r_[rng.normal(size=3) * scale, rng.normal(size=3) * 10])
+                                  for _ in range(4))
+            z_i = a_i.between(b_i).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * scale))
+            z_j = a_j.between(b_j)
+            rows.append([p.matrix() for p in (a_i, b_i, a_j, b_j, z_i, z_j)])
+            A = a_j.between(a_i)
+            tail = b_i.between(b_j).compose(z_j.inverse()).compose(A)
+            want.append((gtsam.Pose3.Logmap(z_i.compose(tail)), tail.inverse().AdjointMap(),
+                         A.inverse().compose(z_j).AdjointMap()))
+    # a cycle that closes a half turn short of identity: GTSAM's branch, not the stacked formula
+    flip = gtsam.Pose3(gtsam.Rot3.Rz(np.pi - 1e-6), np.ones(3))
+    rows.append([gtsam.Pose3().matrix()] * 4 + [flip.matrix(), gtsam.Pose3().matrix()])
+    want.append((gtsam.Pose3.Logmap(flip), np.eye(6), np.eye(6)))
+    M = np.array(rows)
+    e, Ad_i, Ad_j = cycle_errors(*(M[:, k] for k in range(6)))
+    for got, expected in zip((e, Ad_i, Ad_j), zip(*want, strict=True), strict=True):
+        np.testing.assert_allclose(got, np.array(expected), rtol=0, atol=1e-8)
 
 
 def test_group_closures_are_mutually_consistent():
