@@ -1307,7 +1307,7 @@ class ConsistencyVerifier(Verifier):
         The poses are composed pair by pair in GTSAM, or stacked in numpy from ``STACKED_PAIRS`` pairs on (the
         same to 1e-13: the verdicts the same); the covariances and the solves are stacked."""
         if len(pairs) >= STACKED_PAIRS:
-            e, Ad_i, Ad_j = self._stacked_cycles(pairs)
+            e, Ad_i, Ad_j, R_i, R_j = self._stacked_cycles(pairs)
         else:
             est = self._pose
             e, Ad_i, Ad_j = [], [], []
@@ -1319,26 +1319,26 @@ class ConsistencyVerifier(Verifier):
                 Ad_i.append(tail.inverse().AdjointMap())
                 Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
             e, Ad_i, Ad_j = np.array(e), np.array(Ad_i), np.array(Ad_j)
-        R_i = np.array([self._entries[i.index].R for i, _ in pairs])
-        R_j = np.array([self._entries[j.index].R for _, j in pairs])
+            R_i = np.array([self._entries[i.index].R for i, _ in pairs])
+            R_j = np.array([self._entries[j.index].R for _, j in pairs])
         S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
         return mahalanobis2(e, S)
 
-    def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:func:`cycle_errors` of many pairs, each pose's matrix taken once (a pool's pairs share them)."""
-        matrices: dict[int, np.ndarray] = {}
-
-        def T(key: int) -> np.ndarray:
-            m = matrices.get(key)
-            if m is None:
-                m = matrices[key] = self._pose(key).matrix()
-            return m
-
-        ends = np.array([(T(i.key_from), T(i.key_to), T(j.key_from), T(j.key_to)) for i, j in pairs])
-        Z_i = np.array([self._entries[i.index].Z for i, _ in pairs])
-        Z_j = np.array([self._entries[j.index].Z for _, j in pairs])
-        return cycle_errors(ends[:, 0], ends[:, 1], ends[:, 2], ends[:, 3], Z_i, Z_j)
+    def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
+        """:func:`cycle_errors` of many pairs, and both closures' covariances: each pose and each candidate
+        gathered once (a pool's pairs share them), then indexed."""
+        ids = np.array([(i.index, j.index) for i, j in pairs])
+        candidates, at = np.unique(ids, return_inverse=True)
+        at = at.reshape(ids.shape)
+        entries = [self._entries[int(k)] for k in candidates]
+        keys = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
+        poses, where = np.unique(keys, return_inverse=True)
+        where = where.reshape(keys.shape)
+        T = np.array([self._pose(int(k)).matrix() for k in poses])
+        Z, R = np.array([e.Z for e in entries]), np.array([e.R for e in entries])
+        i, j = at[:, 0], at[:, 1]
+        e, Ad_i, Ad_j = cycle_errors(T[where[i, 0]], T[where[i, 1]], T[where[j, 0]], T[where[j, 1]], Z[i], Z[j])
+        return e, Ad_i, Ad_j, R[i], R[j]
 
     def _row_add(self, a: int, b: int, passed: bool) -> None:
         row = self._pair_rows.setdefault(a, (set(), set()))
