@@ -1306,6 +1306,9 @@ class ConsistencyVerifier(Verifier):
         makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
         The poses are composed pair by pair in GTSAM, or stacked in numpy from ``STACKED_PAIRS`` pairs on (the
         same to 1e-13: the verdicts the same); the covariances and the solves are stacked."""
+        if len(pairs) > STACKED_CHUNK:  # a pool's first search tests up to 36,000 pairs: bounded temporaries
+            return np.concatenate([self._pairs_d2(pairs[k:k + STACKED_CHUNK])
+                                   for k in range(0, len(pairs), STACKED_CHUNK)])
         if len(pairs) >= STACKED_PAIRS:
             e, Ad_i, Ad_j, R_i, R_j = self._stacked_cycles(pairs)
         else:
@@ -1355,17 +1358,25 @@ class ConsistencyVerifier(Verifier):
         for k, i in enumerate(indices):
             at.setdefault(i, []).append(k)
         pool, rows = set(at), self._pair_rows
-        untested = sorted((p, q) for p, a in enumerate(indices)
-                          for b in (pool - rows[a][0] if a in rows else pool) for q in at[b] if q > p)
-        missing = [(cands[p], cands[q]) for p, q in untested]
+        untested: list[tuple[int, list[int]]] = []  # (p, positions q > p of the pairs the cache lacks), p ascending
+        for p, a in enumerate(indices):
+            qs = sorted(q for b in (pool - rows[a][0] if a in rows else pool) for q in at[b] if q > p)
+            if qs:
+                untested.append((p, qs))
         # Pair results are cached: the estimate each was first tested on decides it. Known: the cache is keyed in
         # the order a search meets a pair, and a review's pool (pending first, then support) can meet a batch's pair
         # reversed and test it again on a newer estimate. Keyed in one order (measured on garage, seed 1): local
         # 500 % 326 -> 78 false closures, but random 500 % 0 -> 8 and recall 0.999 -> 0.643; with every pair also
         # tested again after a refutation or a solve, random 500 % held (0, 0.982) but local 500 % ran past 40 min.
-        if missing:
-            for (i, j), d2 in zip(missing, self._pairs_d2(missing), strict=True):
-                self._row_add(i.index, j.index, bool(d2 <= self.strict_gate))  # the pairwise test is always strict
+        if untested:
+            missing = [(cands[p], cands[q]) for p, qs in untested for q in qs]
+            passed = (self._pairs_d2(missing) <= self.strict_gate).tolist()  # the pairwise test is always strict
+            k = 0
+            for p, qs in untested:
+                row = rows.setdefault(indices[p], (set(), set()))
+                row[0].update(indices[q] for q in qs)
+                row[1].update(indices[q] for q, ok in zip(qs, passed[k:k + len(qs)], strict=True) if ok)
+                k += len(qs)
         adj = [0] * n  # bit q of adj[p]: the pair at positions p, q passed (as cached in pool order)
         for p, a in enumerate(indices):
             for b in (pool & rows[a][1] if a in rows else ()):
@@ -1526,6 +1537,7 @@ def _spread(items: list, n: int) -> list:
 #: From this many pairs on, a pairwise test composes the cycles stacked in numpy instead of pair by pair in
 #: GTSAM (measured on 44 candidates' pairs: 842 against 598 µs for 170 pairs, 314 against 350 µs for 64).
 STACKED_PAIRS = 96
+STACKED_CHUNK = 4096  # ... and at most this many at once (each stacked array of 6x6 a pair then holds 1.2 MB)
 
 
 @lru_cache(maxsize=16)

@@ -193,6 +193,10 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
     return dist, pred
 
 
+#: Lightest paths kept at once (odometry alone leaves the graph as it was, so a stream of false candidates would
+#: add one each).
+WALKED_PATHS = 256
+
 #: Graphs without some factors kept for reuse (each holds its shortest-path trees, at most MASKED_TREES).
 MASKED_GRAPHS = 4
 MASKED_TREES = 64
@@ -470,7 +474,7 @@ class PathCovariance:
     def _steps(self, a: int, b: int) -> list[tuple[int, int]] | None:
         """``(edge, node)`` steps of the lightest path from node ``a`` to node ``b``, as :meth:`_path` walks it."""
         built = self._built()
-        if self._walked[0] != (self.version, built):
+        if self._walked[0] != (self.version, built) or len(self._walked[1]) >= WALKED_PATHS:
             self._walked = ((self.version, built), {})
         walked = self._walked[1].get((a, b))
         if walked is not None:

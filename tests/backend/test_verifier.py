@@ -584,6 +584,7 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(mon
     import backend.verification.consistency as consistency
 
     monkeypatch.setattr(consistency, "STACKED_PAIRS", stacked_from)
+    monkeypatch.setattr(consistency, "STACKED_CHUNK", 5)  # the 21 pairs in chunks
     rng = np.random.default_rng(11)
     poses = {k: _random_pose(rng) for k in range(8)}
     ends = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 3), (1, 6), (5, 2)]
