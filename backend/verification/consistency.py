@@ -757,12 +757,12 @@ class ConsistencyVerifier(Verifier):
         """Reject a candidate the gate of its power (``ratio``, :meth:`_gate_of`) refuses; it is judged again if σ0²
         rises until its d² would pass that gate (:meth:`_regate_rejected`). With its innovation covariance
         ``unknown`` instead of its power, the power is computed when that needs it (:meth:`_weak`)."""
-        entry.first_S = unknown
-        entry.weak = None if unknown is not None else ratio > self.config.weak_gate_ratio
-        gate = self._gate_of(ratio)
-        decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2, gate))
+        decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2, self._gate_of(ratio)))
+        entry.weak = ratio > self.config.weak_gate_ratio
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1) at today's gate
             self._gate_rejected.add(entry.candidate.index)
+            if unknown is not None:
+                entry.weak, entry.first_S = None, unknown
         return decision
 
     def _regate_rejected(self) -> None:
@@ -1304,41 +1304,49 @@ class ConsistencyVerifier(Verifier):
         the χ² gate, with the covariance of both measurements (the estimate's own uncertainty along the cycle is
         neglected: for competing hypotheses of one edge it is zero). Not calibrated: neglecting that uncertainty
         makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
-        The poses are composed pair by pair in GTSAM, or stacked in numpy from ``STACKED_PAIRS`` pairs on (the
-        same to 1e-13: the verdicts the same); the covariances and the solves are stacked."""
-        if len(pairs) > STACKED_CHUNK:  # a pool's first search tests up to 36,000 pairs: bounded temporaries
-            return np.concatenate([self._pairs_d2(pairs[k:k + STACKED_CHUNK])
+        The poses are composed pair by pair in GTSAM, or, from ``STACKED_PAIRS`` pairs on, stacked in numpy
+        for the whole call (d² the same to 1e-11 relative at poses 1 km apart, 1e-12 at 1 m); the covariances and
+        the solves are stacked."""
+        if len(pairs) >= STACKED_PAIRS:  # every chunk stacked alike (a pool's first search may test 36,000 pairs)
+            return np.concatenate([self._stacked_d2(pairs[k:k + STACKED_CHUNK])
                                    for k in range(0, len(pairs), STACKED_CHUNK)])
-        if len(pairs) >= STACKED_PAIRS:
-            e, Ad_i, Ad_j, R_i, R_j = self._stacked_cycles(pairs)
-        else:
-            est = self._pose
-            e, Ad_i, Ad_j = [], [], []
-            for i, j in pairs:
-                B = est(i.key_to).between(est(j.key_to))
-                A = est(j.key_from).between(est(i.key_from))
-                tail = B.compose(j.T_from_to.inverse()).compose(A)
-                e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
-                Ad_i.append(tail.inverse().AdjointMap())
-                Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
-            e, Ad_i, Ad_j = np.array(e), np.array(Ad_i), np.array(Ad_j)
-            R_i = np.array([self._entries[i.index].R for i, _ in pairs])
-            R_j = np.array([self._entries[j.index].R for _, j in pairs])
+        return self._composed_d2(pairs)
+
+    def _stacked_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
+        e, Ad_i, Ad_j, R_i, R_j = self._stacked_cycles(pairs)
         S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
         return mahalanobis2(e, S)
+
+    def _composed_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
+        est = self._pose
+        e, Ad_i, Ad_j = [], [], []
+        for i, j in pairs:
+            B = est(i.key_to).between(est(j.key_to))
+            A = est(j.key_from).between(est(i.key_from))
+            tail = B.compose(j.T_from_to.inverse()).compose(A)
+            e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
+            Ad_i.append(tail.inverse().AdjointMap())
+            Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
+        Ad_i, Ad_j = np.array(Ad_i), np.array(Ad_j)
+        R_i = np.array([self._entries[i.index].R for i, _ in pairs])
+        R_j = np.array([self._entries[j.index].R for _, j in pairs])
+        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
+        return mahalanobis2(np.array(e), S)
 
     def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
         """:func:`cycle_errors` of many pairs, and both closures' covariances: each pose and each candidate
         gathered once (a pool's pairs share them), then indexed."""
+        by_index = {c.index: c for pair in pairs for c in pair}
         ids = np.array([(i.index, j.index) for i, j in pairs])
-        candidates, at = np.unique(ids, return_inverse=True)
+        indices, at = np.unique(ids, return_inverse=True)
         at = at.reshape(ids.shape)
-        entries = [self._entries[int(k)] for k in candidates]
-        keys = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
+        cands = [by_index[int(k)] for k in indices]
+        keys = np.array([(c.key_from, c.key_to) for c in cands], dtype=np.uint64)
         poses, where = np.unique(keys, return_inverse=True)
         where = where.reshape(keys.shape)
         T = np.array([self._pose(int(k)).matrix() for k in poses])
-        Z, R = np.array([e.Z for e in entries]), np.array([e.R for e in entries])
+        Z = np.array([c.T_from_to.matrix() for c in cands])
+        R = np.array([self._entries[c.index].R for c in cands])
         i, j = at[:, 0], at[:, 1]
         e, Ad_i, Ad_j = cycle_errors(T[where[i, 0]], T[where[i, 1]], T[where[j, 0]], T[where[j, 1]], Z[i], Z[j])
         return e, Ad_i, Ad_j, R[i], R[j]
@@ -1497,6 +1505,7 @@ class ConsistencyVerifier(Verifier):
              ) -> Decision | None:
         unchanged = entry.status is status and status is Status.PENDING and entry.reviews > 1
         self._gate_rejected.discard(entry.candidate.index)  # the latest gate rejections only
+        entry.first_S = None
         self._status_changes += 1
         if status is Status.RETRACTED:
             self._retractions += 1

@@ -599,6 +599,8 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(mon
     verifier.decide(candidates, _PosesView(poses))
     pairs = [(i, j) for i in candidates for j in candidates if i.index < j.index]
     stacked = verifier._pairs_d2(pairs)
+    # the numpy and the GTSAM compositions of the same cycles
+    np.testing.assert_allclose(verifier._stacked_d2(pairs), verifier._composed_d2(pairs), rtol=1e-11, atol=0)
     for (i, j), d2 in zip(pairs, stacked, strict=True):
         B = poses[i.key_to].between(poses[j.key_to])
         A = poses[j.key_from].between(poses[i.key_from])
@@ -642,7 +644,7 @@ def test_stacked_cycles_are_gtsams():
     M = np.array(rows)
     e, Ad_i, Ad_j = cycle_errors(*(M[:, k] for k in range(6)))
     for got, expected in zip((e, Ad_i, Ad_j), zip(*want, strict=True), strict=True):
-        np.testing.assert_allclose(got, np.array(expected), rtol=0, atol=1e-8)
+        np.testing.assert_allclose(got, np.array(expected), rtol=0, atol=1e-11)  # translations of ~10 m
 
 
 def test_group_closures_are_mutually_consistent():
