@@ -1305,19 +1305,15 @@ class ConsistencyVerifier(Verifier):
         neglected: for competing hypotheses of one edge it is zero). Not calibrated: neglecting that uncertainty
         makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
         The poses are composed pair by pair in GTSAM, or, from ``STACKED_PAIRS`` pairs on, stacked in numpy
-        for the whole call (d² the same to 1e-11 relative at poses 1 km apart, 1e-12 at 1 m); the covariances and
+        for the whole call (d² the same to 4e-12 relative at poses 1 m apart, 2e-10 at 1 km); the covariances and
         the solves are stacked."""
-        if len(pairs) >= STACKED_PAIRS:  # every chunk stacked alike (a pool's first search may test 36,000 pairs)
-            return np.concatenate([self._stacked_d2(pairs[k:k + STACKED_CHUNK])
-                                   for k in range(0, len(pairs), STACKED_CHUNK)])
-        return self._composed_d2(pairs)
+        if len(pairs) < STACKED_PAIRS:
+            return _cycles_d2(*self._composed_cycles(pairs))
+        return np.concatenate([_cycles_d2(*self._stacked_cycles(pairs[k:k + STACKED_CHUNK]))  # every chunk alike
+                               for k in range(0, len(pairs), STACKED_CHUNK)])  # (a pool's first may hold 36,000)
 
-    def _stacked_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
-        e, Ad_i, Ad_j, R_i, R_j = self._stacked_cycles(pairs)
-        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
-        return mahalanobis2(e, S)
-
-    def _composed_d2(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> np.ndarray:
+    def _composed_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
+        """``(e, Ad_i, Ad_j, R_i, R_j)`` of :meth:`_stacked_cycles`, composed pair by pair in GTSAM."""
         est = self._pose
         e, Ad_i, Ad_j = [], [], []
         for i, j in pairs:
@@ -1327,15 +1323,13 @@ class ConsistencyVerifier(Verifier):
             e.append(gtsam.Pose3.Logmap(i.T_from_to.compose(tail)))
             Ad_i.append(tail.inverse().AdjointMap())
             Ad_j.append(A.inverse().compose(j.T_from_to).AdjointMap())
-        Ad_i, Ad_j = np.array(Ad_i), np.array(Ad_j)
         R_i = np.array([self._entries[i.index].R for i, _ in pairs])
         R_j = np.array([self._entries[j.index].R for _, j in pairs])
-        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
-        return mahalanobis2(np.array(e), S)
+        return np.array(e), np.array(Ad_i), np.array(Ad_j), R_i, R_j
 
     def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
-        """:func:`cycle_errors` of many pairs, and both closures' covariances: each pose and each candidate
-        gathered once (a pool's pairs share them), then indexed."""
+        """:func:`cycle_errors` of many pairs and both closures' covariances, ``(e, Ad_i, Ad_j, R_i, R_j)``: each
+        pose and each candidate gathered once (a pool's pairs share them), then indexed."""
         by_index = {c.index: c for pair in pairs for c in pair}
         ids = np.array([(i.index, j.index) for i, j in pairs])
         indices, at = np.unique(ids, return_inverse=True)
@@ -1517,6 +1511,12 @@ class ConsistencyVerifier(Verifier):
     @property
     def statuses(self) -> dict[int, Status]:
         return {i: e.status for i, e in self._entries.items()}
+
+
+def _cycles_d2(e: np.ndarray, Ad_i: np.ndarray, Ad_j: np.ndarray, R_i: np.ndarray, R_j: np.ndarray) -> np.ndarray:
+    """PCM's d² of stacked cycles, both measurements' covariances moved to the cycle's right end."""
+    S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
+    return mahalanobis2(e, S)
 
 
 def _clusters(entries: list[_Entry], gap: int) -> list[list[_Entry]]:

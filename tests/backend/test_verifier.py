@@ -600,7 +600,8 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(mon
     pairs = [(i, j) for i in candidates for j in candidates if i.index < j.index]
     stacked = verifier._pairs_d2(pairs)
     # the numpy and the GTSAM compositions of the same cycles
-    np.testing.assert_allclose(verifier._stacked_d2(pairs), verifier._composed_d2(pairs), rtol=1e-11, atol=0)
+    np.testing.assert_allclose(consistency._cycles_d2(*verifier._stacked_cycles(pairs)),
+                               consistency._cycles_d2(*verifier._composed_cycles(pairs)), rtol=1e-11, atol=0)
     for (i, j), d2 in zip(pairs, stacked, strict=True):
         B = poses[i.key_to].between(poses[j.key_to])
         A = poses[j.key_from].between(poses[i.key_from])
