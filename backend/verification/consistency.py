@@ -97,7 +97,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import Literal, Protocol
@@ -422,7 +422,7 @@ class ConsistencyVerifier(Verifier):
         if pairs is not None:  # checkpoints before the rows kept a map of pairs: of verdicts, or of d² earlier
             self._pair_rows = {}
             for (a, b), v in pairs.items():
-                self._row_add(a, b, v if isinstance(v, bool) else v <= self.strict_gate)
+                self._row_add(a, [b], [b] if (v if isinstance(v, bool) else v <= self.strict_gate) else [])
 
     def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
         self._begin(view)
@@ -1345,11 +1345,11 @@ class ConsistencyVerifier(Verifier):
         e, Ad_i, Ad_j = cycle_errors(T[where[i, 0]], T[where[i, 1]], T[where[j, 0]], T[where[j, 1]], Z[i], Z[j])
         return e, Ad_i, Ad_j, R[i], R[j]
 
-    def _row_add(self, a: int, b: int, passed: bool) -> None:
+    def _row_add(self, a: int, tested: Iterable[int], passed: Iterable[int]) -> None:
+        """Pairs (a, b) tested, for each b of ``tested``, and those of them that ``passed``."""
         row = self._pair_rows.setdefault(a, (set(), set()))
-        row[0].add(b)
-        if passed:
-            row[1].add(b)
+        row[0].update(tested)
+        row[1].update(passed)
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
@@ -1375,9 +1375,8 @@ class ConsistencyVerifier(Verifier):
             passed = (self._pairs_d2(missing) <= self.strict_gate).tolist()  # the pairwise test is always strict
             k = 0
             for p, qs in untested:
-                row = rows.setdefault(indices[p], (set(), set()))
-                row[0].update(indices[q] for q in qs)
-                row[1].update(indices[q] for q, ok in zip(qs, passed[k:k + len(qs)], strict=True) if ok)
+                self._row_add(indices[p], (indices[q] for q in qs),
+                              (indices[q] for q, ok in zip(qs, passed[k:k + len(qs)], strict=True) if ok))
                 k += len(qs)
         adj = [0] * n  # bit q of adj[p]: the pair at positions p, q passed (as cached in pool order)
         for p, a in enumerate(indices):
