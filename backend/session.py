@@ -272,6 +272,9 @@ class Session:
         self._run_update(update, what=f"retraction of {factor_id!r}")
         self._batches += 1
         self._journal.append(update)
+        # iSAM2 stays linearised where the closure pulled the map and relinearises only every relinearize_skip
+        # updates: without this the estimate right after is one linear step from there (1 rad off in the test)
+        self._relinearize()
         if isinstance(record.spec, LoopClosureFactor):
             self._set_status(record, Status.RETRACTED.value, "retracted by the client")
         else:
@@ -671,8 +674,11 @@ class Session:
         update is one Gauss-Newton step: relinearise with a few extra journaled updates, as GTSAM's own IMU
         examples do, so the live estimate converges without waiting for a refinement. Measured on KITTI with
         50 IMU keyframes per POST: the unsettled live estimate was 53.7 m off at the used GPS fixes."""
-        if created < self.config.settle_min_created:
-            return
+        if created >= self.config.settle_min_created:
+            self._relinearize()
+
+    def _relinearize(self) -> None:
+        """Up to ``settle_updates`` journaled updates that relinearise, until every delta is below the threshold."""
         for _ in range(self.config.settle_updates):
             update = Update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], relinearize=True)
             relinearized = self._run_update(update, what="settling")

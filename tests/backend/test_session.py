@@ -762,6 +762,35 @@ class _Bending(Verifier):
         return reason
 
 
+def _bent_then_retracted(relinearize: bool) -> tuple[float, float]:
+    """A closure 1 rad and 2 m off bends 8 poses for 12 batches (iSAM2 relinearises there), then the client
+    retracts it: (largest pose error against the odometry alone, the graph's error) right after."""
+    reference, truth = odometry_session(8)
+    s, _ = odometry_session(8)
+    s.verifier = _Scripted()
+    if not relinearize:
+        s._relinearize = lambda: None
+    offset = gtsam.Pose3(gtsam.Rot3.Rz(1.0), np.array([2.0, 0.0, 0.0]))
+    s.apply([loop("a/8", "a/0", truth[8].between(truth[0]).compose(offset), sigma=0.01, id="x")])
+    for i, T in enumerate(odometry(5, 12), start=9):
+        for session in (s, reference):
+            session.apply([between(f"a/{i - 1}", f"a/{i}", T)])
+    s.retract("x")
+    assert [d.status for d in s.decisions] == ["accepted", "retracted"]
+    worst = max(np.linalg.norm(pose_of(s, f"a/{i}").localCoordinates(pose_of(reference, f"a/{i}")))
+                for i in range(21))
+    return float(worst), s.error()
+
+
+def test_a_retraction_relinearises_where_the_closure_had_bent_the_map():
+    """iSAM2 relinearises only every relinearize_skip updates: removing a closure that bent the map for a while
+    would leave the estimate one linear step from where the closure had pulled it."""
+    worst, error = _bent_then_retracted(relinearize=True)
+    assert worst < 1e-4 and error < 1e-8
+    worst, error = _bent_then_retracted(relinearize=False)  # what the test guards against
+    assert worst > 0.1 and error > 1.0
+
+
 def test_a_verifier_asking_for_a_new_solve_gets_one_after_its_review(monkeypatch):
     s, truth = odometry_session(8)
     s.verifier = _Bending()

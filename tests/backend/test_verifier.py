@@ -718,18 +718,19 @@ def test_variance_factor_calibrates_a_pessimistic_graph():
 
 
 def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
-    """sphere2500 (GTSAM's file), local-group 100 %, its first 700 poses, σ0² measured on the estimate: two false
-    groups near the start are confirmed while σ0² rests on 20 closures and reads 0.98; once it rests on 100
-    (0.14) they no longer fit the measurements without them and are retracted. Judged only at confirmation, 25
-    of them stay (measured). With σ0² measured without the provisional groups (the default) no false group is
-    confirmed early on this stream."""
+    """sphere2500 (GTSAM's file), local-group 100 %, its first 900 poses, σ0² measured on the estimate: false
+    groups near the start are confirmed while σ0² rests on 20 closures and reads near 1; once it rests on 100
+    (0.14) they no longer fit the measurements without them and are retracted (27 closures, measured). Judged
+    only at confirmation, 25 of them stayed (measured on the first 700 poses, before a closure that lost to a
+    rival had to wait while the rival stands; since, no false group is confirmed early there). With σ0² measured
+    without the provisional groups (the default) no false group is confirmed early on this stream."""
     from backend import catalogue
 
     graph = catalogue.load_graph("sphere2500")
     batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
     # Without the new solves a strained estimate asks for: they change which groups stand early on this stream.
     config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False)
-    session = _run(batches[:700], ConsistencyVerifier(config))
+    session = _run(batches[:900], ConsistencyVerifier(config))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
     assert session.verifier.settled and not session.verifier._early
@@ -964,6 +965,35 @@ def test_a_clean_stream_fit_checks_a_provisional_member_with_a_widened_kernel_at
     assert [e.status for e in cases] == ["retracted", "accepted", "accepted", "accepted"]
     strict = ConsistencyVerifier(ConsistencyConfig(clean_odds=0))
     assert {round(strict._fit_gate(e), 1) for e in cases} == {38.3}
+
+
+@pytest.mark.parametrize("ratio", [2.0, 50.0])
+def test_a_closure_that_lost_to_a_standing_rival_is_not_accepted_by_a_clique(monkeypatch, ratio):
+    """A candidate that lost the pairwise test to a closure of its batch waits while that closure stands, whatever
+    its gate (strong or weak) and whatever clique it is in: the pool holds only the most recent supports, so the
+    rival need not be in it (measured on manhattan local 100 % with 5 supports: a false closure 2954->2964, 0.58
+    m off, was accepted in a set of 5 without its rival). Once the rival is retracted, the clique decides."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    z = gtsam.Pose3()
+    spec = parse_factors([_closure(0, 1, z, "c")])[0]
+    verifier = ConsistencyVerifier()
+    for index in range(4):
+        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6), Status.PENDING, 0, reviews=1)
+    entry, rival = verifier._entries[0], verifier._entries[1]
+    entry.gated, entry.rivals, rival.status = (verifier._paths.version, 1.0, ratio), (1,), Status.ACCEPTED
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: [0, 2, 3])
+    accepted = []
+    monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: accepted.append(e.candidate.index))
+    verifier._pending = [0]
+    verifier._judge_pending()
+    assert accepted == [] and verifier._pending == [0]
+    assert "inconsistent with 1 closure(s) that won over it" in entry.reason
+    rival.status = Status.RETRACTED
+    verifier._judge_pending()
+    assert accepted == [0]
 
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
