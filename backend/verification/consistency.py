@@ -843,9 +843,9 @@ class ConsistencyVerifier(Verifier):
                 # not accepted while a closure that won over it stands, by its gate or by a clique: the pool holds
                 # only the most recent supports, so the rival need not be in it (measured on manhattan local 100 %
                 # with 5 supports: the false closure 2954->2964 of _beaten was accepted in a set of 5 without it)
-                beaten = self._beaten(entry) if entry.rivals else 0
+                beaten = self._beaten(entry)
                 if beaten:
-                    strong, power = False, f"{power}, inconsistent with {beaten} closure(s) that won over it"
+                    power = f"{power}, inconsistent with {beaten} closure(s) that won over it"
                 why = f"{self._d2_text(d2)} ≤ {self._gate_of(ratio)[0]:.1f}, {power}"
                 if not beaten and (strong or (index in clique and len(clique) >= self.config.min_support)):
                     if not strong:
