@@ -358,7 +358,6 @@ class ConsistencyVerifier(Verifier):
         self._reviews = 0
         self._marginals: dict[int, np.ndarray] = {}
         self._poses: dict[int, gtsam.Pose3] = {}
-        # PCM verdict of a pair, 0 or inf (older checkpoints: its d²), tested at the strict gate
         # PCM verdicts, cached by a pair's first candidate a in the order a search met it: (every b of a pair (a, b)
         # tested, those that passed the strict gate). Sets of candidates, not a map of pairs: garage 500 % caches
         # millions, and a clique search finds a pool's untested pairs and its adjacency by set operations
@@ -418,6 +417,7 @@ class ConsistencyVerifier(Verifier):
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
         self._tail_counts = [self._tails.count(k) for k in range(3)]
+        self.__dict__.pop("_rows", None)  # a cache of _pairs that a609a8d's checkpoints carry (as None)
         pairs = self.__dict__.pop("_pairs", None)
         if pairs is not None:  # checkpoints before the rows kept a map of pairs: of verdicts, or of d² earlier
             self._pair_rows = {}

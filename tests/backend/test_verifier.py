@@ -1224,8 +1224,9 @@ def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch
     verifier = ConsistencyVerifier()
     old = {(int(i), int(j)): float(rng.choice([5.0, 50.0])) for i, j in rng.integers(0, 40, (60, 2))}
     state = verifier.export_state()
-    state["_pairs"] = dict(old)
+    state["_pairs"], state["_rows"] = dict(old), None  # as a609a8d's checkpoints held them
     verifier.restore_state(state)
+    assert "_pairs" not in verifier.__dict__ and "_rows" not in verifier.__dict__
     verifier._entries = {i: SimpleNamespace(candidate=SimpleNamespace(index=i)) for i in range(40)}
     reference = dict(old)
     for _ in range(60):
