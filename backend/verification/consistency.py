@@ -188,6 +188,16 @@ class ConsistencyConfig(BaseModel):
                           "200 and a search of 1-6 s at every review (the stream did not end in 25 minutes); with "
                           "256 it ends in 325 s. Measured on garage, where pools pass 256: local-group 100 % recall "
                           "0.963 -> 0.984, random 500 % 1 -> 0 false and recall 0.715 -> 0.821.")
+    moved_factor: float = Field(default=4.0, ge=0, description="At full checks, a candidate the gate rejected "
+                                "whose whitened residual² at the estimate fell by this factor since, to within the "
+                                "gate, is judged again, and so, once, is a closure refuted with its group that fits "
+                                "the estimate within the gate (:meth:`ConsistencyVerifier._regate_moved`); 0: "
+                                "neither. Measured (seed 1): garage's recall 1.0 and ATE within 0.1 % of the "
+                                "outlier-free one on 16 of its 17 rows (before: 2).")
+    spare_probability: float = Field(default=0.95, gt=0, lt=1, description="A closure refuted with its group is "
+                                     "judged again once its whitened residual² at the estimate is within this "
+                                     "quantile (``moved_factor``; χ²(6)=12.6): false groups at one rigid offset can "
+                                     "fit closure by closure up to the gate.")
     regate_every: int = Field(default=5, ge=1, description="Re-gate a pending candidate at most this often "
                               "(reviews), and only if a closure came or went since its last gate.")
     default_kernel: KernelName = Field(default="cauchy")
@@ -313,6 +323,8 @@ class _Entry:
     weak: bool | None = False  # its latest gate rejection was behind a weak gate: judged again at the strict
     # quantile (None: not known yet, ``first_S`` tells)
     first_S: np.ndarray | None = None  # the innovation covariance of a rejection whose gate power is not known yet
+    rejected_r2: float | None = None  # whitened residual² (uncalibrated) at the estimate of its latest rejection
+    spared: bool = False  # refuted with a group, then judged again (:meth:`ConsistencyVerifier._regate_moved`)
 
     @cached_property
     def Z(self) -> np.ndarray:
@@ -345,6 +357,7 @@ class ConsistencyVerifier(Verifier):
         self._gate_p, self._retract_p = self._strict
         self.gate = self.strict_gate = float(chi2.ppf(self.config.gate_probability, 6))
         self.retract_gate = self.strict_retract = float(chi2.ppf(self.config.retract_probability, 6))
+        self.spare_gate = float(chi2.ppf(self.config.spare_probability, 6))
         self._default_parameter = make_kernel(None, self.config.default_kernel)[1]  # what _kernel widens from
         self._first_gates: list[bool] = []  # failed the strict gate, per new candidate: the stream's contamination
         self._failed_first = 0  # ... of them True
@@ -576,6 +589,7 @@ class ConsistencyVerifier(Verifier):
         if full:
             changes += self._readmit()
             self._regate_rejected()
+            self._regate_moved()
             if collapsed:  # rejected since σ0² fell, against the estimate this check straightens
                 self._requeue_rejected(self._reviews - 1)
         last = {d.candidate.index: d for d in changes}  # one decision per candidate: its latest
@@ -759,6 +773,7 @@ class ConsistencyVerifier(Verifier):
         ``unknown`` instead of its power, the power is computed when that needs it (:meth:`_weak`)."""
         decision = self._set(entry, Status.REJECTED, self._reject_reason(entry.candidate, d2, self._gate_of(ratio)))
         entry.weak = ratio > self.config.weak_gate_ratio
+        entry.rejected_r2 = self._residual2(entry, calibrated=False)
         if entry.raw_d2 <= self.gate:  # else it fails at any σ0² (σ0² ≤ 1) at today's gate
             self._gate_rejected.add(entry.candidate.index)
             if unknown is not None:
@@ -784,6 +799,42 @@ class ConsistencyVerifier(Verifier):
         again = [i for i in self._gate_rejected if i not in pending and self._entries[i].raw_d2 /
                  self.variance_factor <= (self.strict_gate if self._weak(self._entries[i]) else self.gate)]
         self._gate_rejected.difference_update(again)
+        self._requeue(again)
+
+    def _regate_moved(self) -> None:
+        """Candidates that fit today's estimate (calibrated whitened residual² within the gate, the measurement's
+        covariance alone) after the verifier turned them away are judged again from the next review:
+
+        - rejected by the gate against an estimate that has since moved towards them (the residual² fell by
+          ``moved_factor`` since). A gate against a path bound trusts the estimate between the two poses; where it
+          was off and later closures corrected it, nothing else reconsiders them. Measured on garage local 100 %
+          (seed 1): 23 true closures were rejected at d²/σ0² 29-30,238 and fitted the final estimate that lacked
+          them (ATE 5.1 mm, the outlier-free 0.3);
+        - refuted with their group, once (``spared``), within the quantile of ``spare_probability``. A group grows
+          by cliques that share a member, so true closures can sit in a false group and fall with it: measured on
+          garage random-group 100 %, 82 true closures refuted with groups fitted the final estimate that lacked
+          them (recall 0.982, ATE 10.4 mm)."""
+        if not self.config.moved_factor:
+            return
+        pending = set(self._pending)
+        entries = [e for e in self._entries.values() if e.candidate.index not in pending and (
+            (e.status is Status.REJECTED and e.rejected_r2 is not None and not e.refuted) or (
+                e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)))]
+        again = []
+        for e, r2 in zip(entries, self._residuals2(entries), strict=True):
+            if e.refuted:
+                fits = r2 <= self.spare_gate
+            else:
+                fits = r2 <= self.gate and r2 * self.variance_factor * self.config.moved_factor <= e.rejected_r2
+            if not fits:
+                continue
+            if e.refuted:  # judged as a new candidate: outside any group, and refuted for good if refuted again
+                e.refuted, e.spared, e.group, e.leans = False, True, None, None
+                for _, members, _ in self._confirmed.values():  # a stray of a confirmed group leaves it
+                    if e.candidate.index in members:
+                        members.remove(e.candidate.index)
+            e.rejected_r2 = None  # measured again if its fresh gate rejects it
+            again.append(e.candidate.index)
         self._requeue(again)
 
     def _weak(self, entry: _Entry) -> bool:
@@ -1121,15 +1172,17 @@ class ConsistencyVerifier(Verifier):
                        f"group of {live} fits them (σ0²={self.variance_factor:.3g})") for i, d2 in strays.items()}
         return self._refute(since, sorted(strays), dependents, reasons)
 
-    def _refute(self, since: int, members: list[int], dependents: list[int], why: str | dict[int, str]
-                ) -> list[Decision]:
+    def _refute(self, since: int, members: list[int], dependents: list[int], why: str | dict[int, str],
+                final: bool = False) -> list[Decision]:
         """Retract a group (or, with a reason per member, those members) for good; what leaned on it, or was
-        rejected while it stood, is judged again."""
+        rejected while it stood, is judged again. Unless ``final``, a member that fits the estimate without it
+        later is judged once more (:meth:`_regate_moved`)."""
         changes: list[Decision] = []
         live = self._live(members)
         self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them
         for e in live:
             e.refuted = True
+            e.spared = e.spared or final
             # accepted in this very review: it never reached the graph, so it is simply rejected
             status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
             text = why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
@@ -1175,8 +1228,9 @@ class ConsistencyVerifier(Verifier):
                        f"χ²({dof}, {self.config.retract_probability})="
                        f"{_chi2_quantile(self.config.retract_probability, dof):.1f} (σb²={self._batch_factor():.3g})")
                 # the minimum held the refuted cluster: the rest wait for the next check
+                # final: its closures fit one by one (that is how they were confirmed), they fail only together
                 return self._refute(since, [e.candidate.index for e in cluster], dependents,
-                                    {e.candidate.index: why for e in cluster})
+                                    {e.candidate.index: why for e in cluster}, final=True)
             self._batch_pass(found)
         return []
 

@@ -763,6 +763,44 @@ def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_jud
     assert [without[k] for k in again] == ["rejected"] * len(again)
 
 
+def _turned_away_then_judged_again(policy: str, fraction: float, poses: int, ids: list[str], status: str,
+                                   reason: str) -> None:
+    """garage (seed 1), its first ``poses``: the true closures ``ids`` were turned away (``status``, a reason
+    holding ``reason``) and are accepted at the end, with no false closure standing; without
+    :meth:`ConsistencyVerifier._regate_moved` (``moved_factor=0``) they stay turned away."""
+    from backend import catalogue
+
+    batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), policy, fraction, 1)
+    session = _run(batches[:poses])
+    turned = {d.id for d in session.decisions if d.status == status and reason in d.reason}
+    assert set(ids) <= turned and all(outliers.is_true(k) for k in ids)
+    after = _status(session)
+    assert [after[k] for k in ids] == ["accepted"] * len(ids)
+    assert not [k for k, v in after.items() if outliers.is_false(k) and v == "accepted"]
+    without = _status(_run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(moved_factor=0))))
+    assert [without[k] for k in ids] == [status] * len(ids)
+
+
+def test_closures_rejected_against_an_estimate_that_later_moved_to_them_are_judged_again(shared_datasets):
+    """garage (shared parking-garage.g2o), random 10 %, first 620 poses: the three true closures 473..475 -> 591
+    (the only ones to it) fail their gates against the dead-reckoned estimate of pose 591 (d²/σ0² 248-1,043). The
+    closures that follow correct it, they fit it 8 reviews later, and the full check at review 600 judges them again:
+    accepted on fresh gates. Without that they stay rejected to the end of the stream (ATE 0.69 mm against the
+    outlier-free 0.30)."""
+    _turned_away_then_judged_again("random", 0.1, 620, ["true-e796", "true-e797", "true-e798"], "rejected",
+                                   "against the current estimate")
+
+
+def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_estimate_fits_them(shared_datasets):
+    """garage (shared parking-garage.g2o), local 100 %, first 650 poses: four true closures 396..398 -> 448/449
+    joined a group of 9 with five false ones (cliques that share a member) and were retracted with it at review
+    592. They fit the estimate without the group: judged again as new candidates, accepted at review 595. (On this
+    path five false closures accepted at reviews 393-546 stand until the fit check retracts them at 601.) Without
+    that they stay retracted to the end of the stream (ATE 5.6 mm against the outlier-free 0.30)."""
+    _turned_away_then_judged_again("local", 1.0, 650, ["true-e561", "true-e562", "true-e563", "true-e565"],
+                                   "retracted", "group of 9 is refuted")
+
+
 def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_its_true_closures(shared_datasets):
     """intel (shared intel.g2o), random 10 %, seed 1: 3 of its 785 true closures read d²/σ0² 32-63 at the end
     against the strict gate's 27.9 (real closures' tails are heavier than χ²'s), and the strict verifier misses
@@ -1244,11 +1282,14 @@ def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch
                                                <= verifier.strict_gate) for a, b in reference)
 
 
-def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it():
+def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it(monkeypatch):
     """At the strict quantiles a gate rejection's reason names the strict gate at any gate power, so the power (an
     eigenvalue problem) waits until σ0² or a clean stream could turn the rejection: then a strong gate is judged
     again at the clean gate and a weak one only at the strict."""
     import math
+
+    # the candidates below have no poses: a rejection's residual at the estimate (for _regate_moved) is not tested
+    monkeypatch.setattr(ConsistencyVerifier, "_residual2", lambda self, entry, calibrated=True: 0.0)
 
     from backend.verification.base import Status
     from backend.verification.consistency import _Entry
