@@ -193,7 +193,7 @@ class ConsistencyConfig(BaseModel):
                                 "gate, is judged again, and so, once, is a closure refuted with its group that fits "
                                 "the estimate within the gate (:meth:`ConsistencyVerifier._regate_moved`); 0: "
                                 "neither. Measured (seed 1): garage's recall 1.0 and ATE within 0.1 % of the "
-                                "outlier-free one on 16 of its 17 rows (before: 2).")
+                                "outlier-free one on 15 of its 17 rows (before: 2).")
     spare_probability: float = Field(default=0.95, gt=0, lt=1, description="A closure refuted with its group is "
                                      "judged again once its whitened residual² at the estimate is within this "
                                      "quantile (``moved_factor``; χ²(6)=12.6): false groups at one rigid offset can "
