@@ -191,7 +191,8 @@ class ConsistencyConfig(BaseModel):
     moved_factor: float = Field(default=4.0, ge=0, description="At full checks, a candidate the gate rejected "
                                 "whose whitened residual² at the estimate fell by this factor since, to within the "
                                 "gate, is judged again, and so, once, is a closure refuted with its group that fits "
-                                "the estimate within the gate (:meth:`ConsistencyVerifier._regate_moved`); 0: "
+                                "the estimate within ``spare_probability``'s quantile "
+                                "(:meth:`ConsistencyVerifier._regate_moved`); 0: "
                                 "neither. Measured (seed 1): garage's recall 1.0 and ATE within 0.1 % of the "
                                 "outlier-free one on 15 of its 17 rows (before: 2).")
     spare_probability: float = Field(default=0.95, gt=0, lt=1, description="A closure refuted with its group is "
@@ -802,14 +803,14 @@ class ConsistencyVerifier(Verifier):
         self._requeue(again)
 
     def _regate_moved(self) -> None:
-        """Candidates that fit today's estimate (calibrated whitened residual² within the gate, the measurement's
-        covariance alone) after the verifier turned them away are judged again from the next review:
+        """Candidates that fit today's estimate (calibrated whitened residual², the measurement's covariance alone)
+        after the verifier turned them away are judged again from the next review:
 
-        - rejected by the gate against an estimate that has since moved towards them (the residual² fell by
-          ``moved_factor`` since). A gate against a path bound trusts the estimate between the two poses; where it
-          was off and later closures corrected it, nothing else reconsiders them. Measured on garage local 100 %
-          (seed 1): 23 true closures were rejected at d²/σ0² 29-30,238 and fitted the final estimate that lacked
-          them (ATE 5.1 mm, the outlier-free 0.3);
+        - rejected by the gate against an estimate that has since moved towards them (the residual², now within
+          the gate, fell by ``moved_factor`` since). A gate against a path bound trusts the estimate between the
+          two poses; where it was off and later closures corrected it, nothing else reconsiders them. Measured on
+          garage local 100 % (seed 1): 23 true closures were rejected at d²/σ0² 29-30,238 and fitted the final
+          estimate that lacked them (ATE 5.1 mm, the outlier-free 0.3);
         - refuted with their group, once (``spared``), within the quantile of ``spare_probability``. A group grows
           by cliques that share a member, so true closures can sit in a false group and fall with it: measured on
           garage random-group 100 %, 82 true closures refuted with groups fitted the final estimate that lacked
