@@ -823,17 +823,15 @@ class ConsistencyVerifier(Verifier):
                 e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)))]
         again = []
         for e, r2 in zip(entries, self._residuals2(entries), strict=True):
-            if e.refuted:
-                fits = r2 <= self.spare_gate
-            else:
-                fits = r2 <= self.gate and r2 * self.variance_factor * self.config.moved_factor <= e.rejected_r2
-            if not fits:
-                continue
             if e.refuted:  # judged as a new candidate: outside any group, and refuted for good if refuted again
+                if r2 > self.spare_gate:
+                    continue
                 e.refuted, e.spared, e.group, e.leans = False, True, None, None
                 for _, members, _ in self._confirmed.values():  # a stray of a confirmed group leaves it
                     if e.candidate.index in members:
                         members.remove(e.candidate.index)
+            elif r2 > self.gate or r2 * self.variance_factor * self.config.moved_factor > e.rejected_r2:
+                continue
             e.rejected_r2 = None  # measured again if its fresh gate rejects it
             again.append(e.candidate.index)
         self._requeue(again)
