@@ -199,6 +199,13 @@ class ConsistencyConfig(BaseModel):
                                      "judged again once its whitened residual² at the estimate is within this "
                                      "quantile (``moved_factor``; χ²(6)=12.6): false groups at one rigid offset can "
                                      "fit closure by closure up to the gate.")
+    timeout_regates: int = Field(default=3, ge=0, description="A candidate rejected for want of a consistent set "
+                                 "is judged again, up to this many times, at a full check where it fits the "
+                                 "estimate within ``spare_probability``'s quantile (:meth:`ConsistencyVerifier."
+                                 "_regate_moved`; ``moved_factor`` 0 turns it off too); 0: never. Judged again, "
+                                 "it needs a consistent set of ``min_support`` candidates, supports aside. Measured "
+                                 "(seed 1): garage random 500 % recall 0.9957 -> 0.9996, manhattan local 500 % "
+                                 "0.9447 -> 0.9504 (ATE 0.823 -> 0.795 m; 11 -> 12 false closures).")
     regate_every: int = Field(default=5, ge=1, description="Re-gate a pending candidate at most this often "
                               "(reviews), and only if a closure came or went since its last gate.")
     default_kernel: KernelName = Field(default="cauchy")
@@ -326,6 +333,8 @@ class _Entry:
     first_S: np.ndarray | None = None  # the innovation covariance of a rejection whose gate power is not known yet
     rejected_r2: float | None = None  # whitened residual² (uncalibrated) at the estimate of its latest rejection
     spared: bool = False  # refuted with a group, then judged again (:meth:`ConsistencyVerifier._regate_moved`)
+    timed_out: int = 0  # times it was rejected for want of a consistent set; > 0 while its latest rejection is one
+    fitted: bool = False  # judged again after a time-out because it fits the estimate: its set excludes supports
 
     @cached_property
     def Z(self) -> np.ndarray:
@@ -814,16 +823,27 @@ class ConsistencyVerifier(Verifier):
         - refuted with their group, once (``spared``), within the quantile of ``spare_probability``. A group grows
           by cliques that share a member, so true closures can sit in a false group and fall with it: measured on
           garage random-group 100 %, 82 true closures refuted with groups fitted the final estimate that lacked
-          them (recall 0.982, ATE 10.4 mm)."""
+          them (recall 0.982, ATE 10.4 mm);
+        - rejected for want of a consistent set (at most ``timeout_regates`` times), within the same quantile. A
+          loop closed by a few closures that arrive more than ``max_pending_reviews`` apart never has three of
+          them pending at once; judged again together once the estimate fits them, they support each other.
+          Measured on garage random 500 %: 20 true closures timed out behind weak gates and fitted the final
+          estimate (residual² 0.0-0.7); judged again, 18 of them are accepted. A candidate that fits the estimate
+          passes the pairwise test with every support, so its set must hold ``min_support`` candidates."""
         if not self.config.moved_factor:
             return
         pending = set(self._pending)
         entries = [e for e in self._entries.values() if e.candidate.index not in pending and (
             (e.status is Status.REJECTED and e.rejected_r2 is not None and not e.refuted) or (
-                e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)))]
+                e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)) or (
+                e.status is Status.REJECTED and 0 < e.timed_out <= self.config.timeout_regates))]
         again = []
         for e, r2 in zip(entries, self._residuals2(entries), strict=True):
-            if e.refuted:  # judged as a new candidate: outside any group, and refuted for good if refuted again
+            if e.timed_out > 0:  # its latest rejection: no consistent set
+                if r2 > self.spare_gate:
+                    continue
+                e.fitted = True
+            elif e.refuted:  # judged as a new candidate: outside any group, and refuted for good if refuted again
                 if r2 > self.spare_gate:
                     continue
                 e.refuted, e.spared, e.group, e.leans = False, True, None, None
@@ -885,6 +905,9 @@ class ConsistencyVerifier(Verifier):
             if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
                 self._clique_memo = (key, set(self._max_clique(pool)))
             clique = self._clique_memo[1]
+            # a candidate that fits the estimate is consistent with every support (the pairwise test reads the
+            # estimate), so one judged again after a time-out because it fits must find its set among the candidates
+            candidates = len(clique - set(support))
             for index, d2, ratio in weak:
                 entry = self._entries[index]
                 strong = ratio <= self.config.weak_gate_ratio
@@ -897,21 +920,25 @@ class ConsistencyVerifier(Verifier):
                 if beaten:
                     power = f"{power}, inconsistent with {beaten} closure(s) that won over it"
                 why = f"{self._d2_text(d2)} ≤ {self._gate_of(ratio)[0]:.1f}, {power}"
-                if not beaten and (strong or (index in clique and len(clique) >= self.config.min_support)):
+                joins = index in clique and len(clique) >= self.config.min_support and (
+                    not entry.fitted or candidates >= self.config.min_support)
+                among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
+                if not beaten and (strong or joins):
                     if not strong:
                         entry.group = self._group_of(clique)
                     changes.append(self._accept(entry, f"{why}; in a mutually consistent set of {len(clique)} "
                                                 f"(PCM maximum clique over {len(pool)})"))
                 elif entry.reviews >= self.config.max_pending_reviews:
+                    entry.timed_out, entry.rejected_r2 = abs(entry.timed_out) + 1, None
                     changes.append(self._set(entry, Status.REJECTED,
                                              f"{_who(entry.candidate)}: {why}; no consistent set of "
                                              f"{self.config.min_support} after {entry.reviews} reviews (largest "
-                                             f"{len(clique)}{' without it' if index not in clique else ''})"))
+                                             f"{len(clique)}{' without it' if index not in clique else ''}{among})"))
                 else:
                     still.append(index)
                     changes.append(self._set(entry, Status.PENDING,
                                              f"{_who(entry.candidate)}: {why}; waiting for a consistent set of "
-                                             f"{self.config.min_support} (largest now {len(clique)})"))
+                                             f"{self.config.min_support} (largest now {len(clique)}{among})"))
         self._pending = still
         return [c for c in changes if c is not None]
 
@@ -1338,6 +1365,7 @@ class ConsistencyVerifier(Verifier):
         for index in indices:
             entry = self._entries[index]
             entry.gated, entry.reviews = None, 0
+            entry.timed_out = -abs(entry.timed_out)  # its time-outs still count, but the latest rejection is not one
         self._pending = sorted(self._pending + indices)
 
     def _link(self, entry: _Entry, active: bool) -> None:

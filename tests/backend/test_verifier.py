@@ -728,8 +728,9 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
 
     graph = catalogue.load_graph("sphere2500")
     batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
-    # Without the new solves a strained estimate asks for: they change which groups stand early on this stream.
-    config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False)
+    # Without the new solves a strained estimate asks for, nor the time-outs judged again: they change which groups
+    # stand early on this stream (with the time-outs judged again, none is confirmed early).
+    config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False, timeout_regates=0)
     session = _run(batches[:900], ConsistencyVerifier(config))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
@@ -764,21 +765,25 @@ def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_jud
 
 
 def _turned_away_then_judged_again(policy: str, fraction: float, poses: int, ids: list[str], status: str,
-                                   reason: str) -> None:
-    """garage (seed 1), its first ``poses``: the true closures ``ids`` were turned away (``status``, a reason
-    holding ``reason``) and are accepted at the end, with no false closure standing; without
-    :meth:`ConsistencyVerifier._regate_moved` (``moved_factor=0``) they stay turned away."""
+                                   reason: str, dataset: str = "garage", off: dict | None = None,
+                                   clean: bool = True, on: dict | None = None) -> None:
+    """``dataset`` (seed 1), its first ``poses``: the true closures ``ids`` were turned away (``status``, a reason
+    holding ``reason``) and are accepted at the end, with no false closure standing (unless ``clean`` is False: none
+    that does not stand without the rule); without the rule (the config ``off``, by default ``moved_factor=0``: no
+    :meth:`ConsistencyVerifier._regate_moved`) they stay turned away. ``on``: the config with the rule."""
     from backend import catalogue
 
-    batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), policy, fraction, 1)
-    session = _run(batches[:poses])
+    batches, _ = outliers.labelled_stream(catalogue.load_graph(dataset), policy, fraction, 1)
+    session = _run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(on or {}))))
     turned = {d.id for d in session.decisions if d.status == status and reason in d.reason}
     assert set(ids) <= turned and all(outliers.is_true(k) for k in ids)
     after = _status(session)
     assert [after[k] for k in ids] == ["accepted"] * len(ids)
-    assert not [k for k, v in after.items() if outliers.is_false(k) and v == "accepted"]
-    without = _status(_run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(moved_factor=0))))
+    without = _status(_run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(off or {"moved_factor": 0})))))
     assert [without[k] for k in ids] == [status] * len(ids)
+    standing = {k for k, v in after.items() if outliers.is_false(k) and v == "accepted"}
+    assert standing <= {k for k, v in without.items() if outliers.is_false(k) and v == "accepted"}
+    assert not (clean and standing)
 
 
 def test_closures_rejected_against_an_estimate_that_later_moved_to_them_are_judged_again(shared_datasets):
@@ -796,9 +801,44 @@ def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_esti
     joined a group of 9 with five false ones (cliques that share a member) and were retracted with it at review
     592. They fit the estimate without the group: judged again as new candidates, accepted at review 595. (On this
     path five false closures accepted at reviews 393-546 stand until the fit check retracts them at 601.) Without
-    that they stay retracted to the end of the stream (ATE 5.6 mm against the outlier-free 0.30)."""
+    that they stay retracted to the end of the stream (ATE 5.6 mm against the outlier-free 0.30). Run with
+    ``timeout_regates=0``: with candidates judged again after their time-outs the stream takes another path, where
+    these four are accepted in a consistent set of 11 and no false closure stands at pose 650."""
     _turned_away_then_judged_again("local", 1.0, 650, ["true-e561", "true-e562", "true-e563", "true-e565"],
-                                   "retracted", "group of 9 is refuted")
+                                   "retracted", "group of 9 is refuted", on={"timeout_regates": 0})
+
+
+def test_candidates_that_waited_in_vain_for_a_consistent_set_are_judged_again_together_once_they_fit(
+        shared_datasets):
+    """manhattan (shared), local 500 %, first 1,252 poses: six true closures from poses 842-903 to 987-1153 pass
+    weak gates (prediction/measurement variance 135-1,626). They arrived over 166 reviews and each was rejected
+    after its 50 for want of a consistent set of 3 (the largest, 7-15, without it). Once later closures had
+    corrected the estimate they fitted it: the full check at review 1,250 judges them again together, and they are
+    accepted at the next review, in a consistent set of 21. Without that (``timeout_regates=0``) they stay
+    rejected. (Five false closures stand at pose 1,252 either way, four of them to the end of the stream: this
+    row's precision fails.)"""
+    _turned_away_then_judged_again("local", 5.0, 1252, ["true-e3902", "true-e3941", "true-e3942", "true-e3948",
+                                                        "true-e3974", "true-e3977"], "rejected", "no consistent set",
+                                   dataset="manhattan", off={"timeout_regates": 0}, clean=False)
+
+
+def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_candidates_not_of_supports(
+        shared_datasets):
+    """garage (shared), random-group 500 %, first 350 poses: the false closure 168->217 timed out at review 265 and
+    fitted the estimate at a later full check. A candidate that fits the estimate passes the pairwise test
+    with every support (the test reads the estimate), so at review 347 it sat in a consistent set of 16 with 15
+    supports: enough for a new candidate. Judged again after a time-out, it needs 3 candidates in its set, and stays
+    out. Measured on the full row without that condition: it was accepted at review 347 (and retracted at 348), and
+    on the path that followed a false closure 981->1509 stood to the end of the stream (ATE 8.3 m)."""
+    from backend import catalogue
+
+    batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), "random-group", 5.0, 1)
+    session = _run(batches[:350])
+    history = [(d.batch, d.status, d.reason) for d in session.decisions if d.id == "false-g403-8057"]
+    assert any(status == "rejected" and "no consistent set" in why for _, status, why in history)
+    again = [(batch, why) for batch, status, why in history if status == "pending" and "after a time-out" in why]
+    assert again and "(largest now 16, 1 of them candidates" in again[-1][1]
+    assert "accepted" not in {status for _, status, _ in history}
 
 
 def test_a_clean_stream_is_gated_at_the_clean_quantiles_and_keeps_the_tails_of_its_true_closures(shared_datasets):
