@@ -18,10 +18,13 @@ current estimate (a loop correction rotates old parts of the map).
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections.abc import Collection
 
 import gtsam
 import numpy as np
+from scipy.linalg import lapack
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -48,12 +51,14 @@ def mahalanobis2(e: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 
 def mahalanobis2_one(e: np.ndarray, S: np.ndarray) -> float:
-    """``eᵀS⁻¹e``; infinite when ``S`` is singular or the result is not finite."""
-    try:
-        d2 = float(e @ np.linalg.solve(S, e))
-    except np.linalg.LinAlgError:
+    """``eᵀS⁻¹e``; infinite when ``S`` is singular or the result is not finite. LAPACK's ``gesv`` called
+    directly, as ``np.linalg.solve`` calls it: 6 against 22 µs a call, the checks being what a 6x6 solve costs
+    (a stream makes one or more per candidate)."""
+    _, _, x, info = lapack.dgesv(S, e)
+    if info != 0:
         return float("inf")
-    return d2 if np.isfinite(d2) else float("inf")
+    d2 = float(e @ x)
+    return d2 if math.isfinite(d2) else float("inf")
 
 
 def pose_arrays(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -179,6 +184,37 @@ class _Entries:
         self._keys, self._edges = np.concatenate(keys), np.concatenate(edges)
 
 
+#: Factors that come or go between two updates of the path graph beyond which it is built afresh (2 entries each).
+PATCH_LIMIT = 64
+
+
+def _patch(graph: csr_matrix, changed: list[tuple[int, int, float | None]]) -> None:
+    """Bring ``graph``, a CSR matrix with columns ascending within each row, up to date in place: each change
+    ``(row, column, weight)`` inserts that entry where it sorts, or with weight None deletes it. A few changes in
+    Python and one concatenation per array: numpy's fixed cost per call is what a patch pays (``np.insert`` alone
+    measured 53 µs here, against 4 µs a slice)."""
+    indptr, indices, data = graph.indptr, graph.indices, graph.data
+    changed = sorted(changed, key=lambda c: (c[0], c[1], c[2] is not None))  # a pair's old entry out, then its new
+    pieces_i, pieces_d, last = [], [], 0
+    for r, c, weight in changed:
+        lo, hi = int(indptr[r]), int(indptr[r + 1])
+        at = lo + bisect.bisect_left(indices[lo:hi].tolist(), c)
+        if at > last:
+            pieces_i.append(indices[last:at])
+            pieces_d.append(data[last:at])
+            last = at
+        if weight is None:  # the entry at ``at`` goes
+            last = at + 1
+        else:  # before the entry at ``at``, or where the pair's old one was (just deleted)
+            pieces_i.append(np.array([c], dtype=indices.dtype))
+            pieces_d.append(np.array([weight]))
+    pieces_i.append(indices[last:])
+    pieces_d.append(data[last:])
+    graph.indices, graph.data = np.concatenate(pieces_i), np.concatenate(pieces_d)
+    for r, _, weight in changed:  # in place: no one else holds it
+        indptr[r + 1:] += -1 if weight is None else 1
+
+
 #: The first search from a source stops at this many times the graph's mean factor weight, and each further one
 #: at 4x the last, until it reaches its target: the settled part of a bounded search is the full search's, so the
 #: paths are the same. Measured on intel random 100 %: the median query lies within 1.4 % of the graph's nodes.
@@ -266,7 +302,9 @@ class PathCovariance:
         self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
         self._entries = _Entries()
         self.version = 0  # bumps when a path between existing poses can change (not for a new leaf)
-        self._csr: tuple[int, int, csr_matrix] | None = None
+        self._csr: tuple[int, int, csr_matrix] | None = None  # (version, nodes built, graph)
+        self._held: set[int] = set()  # the factors it holds
+        self._touched: list[int] = []  # factors added or switched since it was brought up to date
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trees_key: tuple[int, int] = (-1, -1)
         # lightest paths found at (version, nodes built), by their ends: a closure's gate, calibration and conflict
@@ -278,10 +316,15 @@ class PathCovariance:
         self._masked_for: tuple[tuple[int, int], dict[tuple[int, ...], _Masked]] = ((-1, -1), {})
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_factors": [], "_walked": ((-1, -1), {})}  # caches, rebuilt on demand
+        return {**self.__dict__, **self._caches()}
 
     def __setstate__(self, state: dict) -> None:
-        self.__dict__.update({**state, "_factors": [], "_walked": ((-1, -1), {})})
+        self.__dict__.update({**state, **self._caches()})
+
+    @staticmethod
+    def _caches() -> dict:
+        """Caches rebuilt on demand (not saved, and reset in a state saved by an older version)."""
+        return {"_factors": [], "_walked": ((-1, -1), {}), "_csr": None, "_held": set(), "_touched": []}
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -317,7 +360,7 @@ class PathCovariance:
             self._Z = np.concatenate([self._Z, np.zeros((grow, 4, 4))])
         self._n_edges += 1
         self._u[edge], self._v[edge] = u, v
-        self._w[edge] = float(np.trace(cov)) + 1e-12
+        self._w[edge] = float(cov.trace()) + 1e-12
         self._C[edge] = world_covariance(T_v, cov)
         if extends and self._chain[v] == self._chain[u] and self._parent_edge[v] == -1:
             self._parent_edge[v] = edge
@@ -332,6 +375,7 @@ class PathCovariance:
         if (u, v) not in self._pair:
             self._pair[(u, v)] = self._pair[(v, u)] = edge
             self._on[edge] = True
+            self._touched.append(edge)
         if not leaf:
             self.version += 1
         return edge
@@ -421,6 +465,7 @@ class PathCovariance:
         self._pair[(u, v)] = self._pair[(v, u)] = rep
         self._on[edges] = False
         self._on[rep] = self._active[rep]
+        self._touched += edges
         self.version += 1
 
     def refresh(self, keys: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
@@ -442,13 +487,26 @@ class PathCovariance:
                 self._P[nodes] = np.cumsum(self._C[parent[nodes]], axis=0)
 
     def _graph(self, nodes: int | None = None) -> csr_matrix:
-        """The graph Dijkstra searches, rebuilt when a path between existing nodes may change (``version``) or
-        when ``nodes`` asks for more nodes than it holds. Nodes added since (a batch's new poses) are reached along
-        their chains (:meth:`_anchor`), so a stream of odometry does not rebuild it."""
-        m = self._n_edges
+        """The graph Dijkstra searches, brought up to date when a path between existing nodes may change
+        (``version``) or when ``nodes`` asks for more nodes than it holds. Nodes added since (a batch's new poses)
+        are reached along their chains (:meth:`_anchor`), so a stream of odometry does not touch it. It holds
+        ``_capacity`` rows, those of nodes not built yet empty (isolated nodes change no search), so that a few
+        factors come and go in place (:func:`_patch`) instead of a new matrix: a stream updates it at every
+        accepted closure, and scipy's constructor and the merge of the sorted entries cost 0.3 ms of 0.35 there."""
         if self._csr is None or self._csr[0] != self.version or (nodes is not None and nodes > self._csr[1]):
             n = len(self._keys)
-            self._csr = (self.version, n, self._entries.csr(self._on[:m], self._w, n))
+            graph = None if self._csr is None or n > self._csr[2].shape[0] else self._csr[2]
+            changed = [e for e in dict.fromkeys(self._touched) if self._on[e] != (e in self._held)]  # once each
+            if graph is not None and len(changed) <= PATCH_LIMIT:
+                _patch(graph, [(r, c, float(self._w[e]) if self._on[e] else None) for e in changed
+                               for r, c in ((int(self._u[e]), int(self._v[e])), (int(self._v[e]), int(self._u[e])))])
+                self._held.symmetric_difference_update(changed)
+            else:
+                on = self._on[:self._n_edges]
+                graph = self._entries.csr(on, self._w, max(1024, 1 << (n - 1).bit_length()))
+                self._held = set(np.flatnonzero(on).tolist())
+            self._touched = []
+            self._csr = (self.version, n, graph)
         return self._csr[2]
 
     def _built(self) -> int:

@@ -429,8 +429,8 @@ def test_a_graph_without_some_factors_is_reused_only_while_it_keeps_the_same_fac
 
 
 def test_path_graph_is_scipys_csr_of_the_active_factors():
-    """The path graph kept sorted as factors come and go is, bit for bit, scipy's COO to CSR conversion of the
-    active factors in both directions (so Dijkstra settles nodes, and breaks ties, as it did on that matrix)."""
+    """The path graph, patched as factors come and go, is bit for bit scipy's COO to CSR conversion of the active
+    factors in both directions (so Dijkstra settles nodes, and breaks ties, as it did on that matrix)."""
     from scipy.sparse import csr_matrix
 
     rng = np.random.default_rng(5)
@@ -439,8 +439,11 @@ def test_path_graph_is_scipys_csr_of_the_active_factors():
     paths = PathCovariance()
     pairs = [(k, k + 1) for k in range(n - 1)]
     for step in range(300):
-        if step % 3 == 0 and paths._n_edges > n:  # retract or re-admit a closure
-            paths.set_active(int(rng.integers(n - 1, paths._n_edges)), bool(rng.integers(2)))
+        if step % 3 == 0 and paths._n_edges > n:  # retract or re-admit a closure, and the others between its poses
+            edge = int(rng.integers(n - 1, paths._n_edges))
+            u, v = int(paths._u[edge]), int(paths._v[edge])
+            for e in [edge] + [e for e in paths._pair_edges[(min(u, v), max(u, v))] if e != edge]:
+                paths.set_active(e, bool(rng.integers(2)))
         else:  # a closure, sometimes a second factor between the same two poses
             u, v = pairs[int(rng.integers(len(pairs)))] if step % 7 == 0 else sorted(rng.choice(n, 2, replace=False))
             paths.add(int(u), int(v), np.eye(6) * rng.uniform(0.1, 2), poses[int(v)], gtsam.Pose3())
@@ -454,9 +457,11 @@ def test_path_graph_is_scipys_csr_of_the_active_factors():
             u, v, w = paths._u[:m][on], paths._v[:m][on], paths._w[:m][on]
             want = csr_matrix((np.concatenate((w, w)), (np.concatenate((u, v)), np.concatenate((v, u)))),
                               shape=(len(paths._keys),) * 2)
-            got = paths._graph()
-            for field in ("indptr", "indices", "data"):
-                assert np.array_equal(getattr(got, field), getattr(want, field)), field
+            got = paths._graph()  # patched in place from the last one, its rows beyond the nodes' empty
+            n_nodes = len(paths._keys)
+            assert np.all(got.indptr[n_nodes:] == got.nnz)
+            for field, size in (("indptr", n_nodes + 1), ("indices", None), ("data", None)):
+                assert np.array_equal(getattr(got, field)[:size], getattr(want, field)), field
 
 
 def test_variance_factor_window_quantile_is_numpys():
