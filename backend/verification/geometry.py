@@ -150,7 +150,8 @@ class _Entries:
     """Both directions of every factor (the undirected graph as a directed one: searched with ``directed=True``,
     scipy does not transpose it at every search, 185 against 112 µs a search on 1,200 poses), kept sorted by
     (row, column) so that the CSR matrix of any set of factors is a mask away. Building it from COO sorts all
-    entries each time: 0.16 ms on intel, where a stream builds it about 1,000 times."""
+    entries each time: 0.16 ms on intel. The path graph is built from it when many factors changed at once
+    (:meth:`PathCovariance._graph`), and the graphs without some factors always are."""
 
     def __init__(self) -> None:
         self._keys = np.zeros(0, dtype=np.int64)  # row << 32 | column, ascending
@@ -489,10 +490,11 @@ class PathCovariance:
     def _graph(self, nodes: int | None = None) -> csr_matrix:
         """The graph Dijkstra searches, brought up to date when a path between existing nodes may change
         (``version``) or when ``nodes`` asks for more nodes than it holds. Nodes added since (a batch's new poses)
-        are reached along their chains (:meth:`_anchor`), so a stream of odometry does not touch it. It holds
-        ``_capacity`` rows, those of nodes not built yet empty (isolated nodes change no search), so that a few
-        factors come and go in place (:func:`_patch`) instead of a new matrix: a stream updates it at every
-        accepted closure, and scipy's constructor and the merge of the sorted entries cost 0.3 ms of 0.35 there."""
+        are reached along their chains (:meth:`_anchor`), so a stream of odometry does not touch it. It holds rows
+        for a power of two of nodes, those not built yet empty (isolated nodes change no search), so that the
+        factors come and gone since are patched in place (:func:`_patch`) rather than a new matrix built: a stream
+        updates it at every accepted closure. Measured on intel's clean stream: 0.13 ms a patch against 0.34 ms a
+        build, of which scipy's constructor and the merge of the sorted entries took 0.27."""
         if self._csr is None or self._csr[0] != self.version or (nodes is not None and nodes > self._csr[1]):
             n = len(self._keys)
             graph = None if self._csr is None or n > self._csr[2].shape[0] else self._csr[2]
