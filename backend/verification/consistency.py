@@ -116,6 +116,7 @@ from backend.verification.geometry import (
     PathCovariance,
     between_errors,
     cycle_errors,
+    lapack_solve,
     mahalanobis2,
     mahalanobis2_one,
     pose_arrays,
@@ -759,10 +760,10 @@ class ConsistencyVerifier(Verifier):
         """Gate power: the prediction's variance relative to the measurement's (1 = as certain as it)."""
         if not np.all(np.isfinite(S)):
             return float("inf")
-        # np.linalg.solve and eigvals' LAPACK routines called directly: the same floats, 41 against 96 µs
-        _, _, M, info = lapack.dgesv(entry.R, S - entry.R)
-        if info != 0:
+        M = lapack_solve(entry.R, S - entry.R)
+        if M is None:
             raise np.linalg.LinAlgError(f"singular measurement covariance of {_who(entry.candidate)}")
+        # eigvals' own LAPACK routine, as for the solve: the same floats, 41 against 96 µs with both
         return float(np.max(lapack.dgeev(M, compute_vl=0, compute_vr=0)[0]))
 
     def _d2_text(self, d2: float) -> str:
@@ -1679,9 +1680,8 @@ def _moments(noise: gtsam.noiseModel.Base) -> tuple[np.ndarray, np.ndarray]:
         if len(_COVARIANCES) >= 4096:
             _COVARIANCES.clear()
         info = R.T @ R
-        # np.linalg.inv's own LAPACK call: the same floats, 4 µs not 16
-        cov, singular = lapack.dgesv(info, np.identity(len(info)))[2:]
-        if singular:
+        cov = lapack_solve(info, np.identity(len(info)))
+        if cov is None:
             raise np.linalg.LinAlgError("singular information matrix in a noise model")
         moments = _COVARIANCES[key] = (cov, info)
         for m in moments:

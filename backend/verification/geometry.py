@@ -50,14 +50,18 @@ def mahalanobis2(e: np.ndarray, S: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d2), d2, np.inf)
 
 
+def lapack_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
+    """``A⁻¹B`` (None if ``A`` is singular) by LAPACK's ``gesv``, the routine ``np.linalg.solve`` and ``inv``
+    call, without their checks: the same floats, and 4-6 against 16-22 µs on a 6x6 system, where the checks are
+    what the solve costs (a stream makes several per candidate)."""
+    _, _, x, info = lapack.dgesv(A, B)
+    return x if info == 0 else None
+
+
 def mahalanobis2_one(e: np.ndarray, S: np.ndarray) -> float:
-    """``eᵀS⁻¹e``; infinite when ``S`` is singular or the result is not finite. LAPACK's ``gesv`` called
-    directly, as ``np.linalg.solve`` calls it: 6 against 22 µs a call, the checks being what a 6x6 solve costs
-    (a stream makes one or more per candidate)."""
-    _, _, x, info = lapack.dgesv(S, e)
-    if info != 0:
-        return float("inf")
-    d2 = float(e @ x)
+    """``eᵀS⁻¹e``; infinite when ``S`` is singular or the result is not finite."""
+    x = lapack_solve(S, e)
+    d2 = float("inf") if x is None else float(e @ x)
     return d2 if math.isfinite(d2) else float("inf")
 
 
