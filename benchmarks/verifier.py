@@ -2,6 +2,12 @@
 
     python benchmarks/verifier.py --dataset intel --policy random --outliers 50% --seed 1 --json out/v.json
     python benchmarks/verifier.py --sweep [--dataset intel ...]      # datasets x policies x 10/50/100/500 %
+    python benchmarks/verifier.py --dataset my_graph.g2o --policy local-group --outliers 1.0 --decisions out/d.jsonl
+
+``--dataset`` is a catalogue name or a pose-graph file (the formats ``backend.io.graphs.read_graph`` reads; ATE
+then against its batch LM solution). ``--decisions FILE`` appends the verifying stream's decision log to FILE, one
+JSON object a line (:func:`decision_log`): every decision with its reason, the closure's label and its status at
+the end, e.g. the reasons the false closures that stand were accepted for.
 
 ``--outliers`` is a fraction (``0.5`` or ``50%``) of the true closures, or an absolute count (``1000``).
 Precision and recall are over the closures' statuses at the end of the stream (labels from factor ids, see
@@ -64,15 +70,27 @@ def _ate(poses: dict[int, gtsam.Pose3], reference: dict[int, gtsam.Pose3]) -> fl
 
 
 def _reference(name: str, graph) -> dict[int, gtsam.Pose3]:
-    truth = catalogue.ground_truth_poses(name)
+    truth = catalogue.ground_truth_poses(name) if name in catalogue.entries("posegraph") else None
     if truth:
         return truth
     values = batch_lm(graph).values
     return {i: values.atPose3(gtsam.symbol("x", i)) for i in graph.indices}
 
 
+def decision_log(session: Session, **fields) -> list[dict]:
+    """Every decision of ``session``'s log in order, as ``{**fields, "id", "label", "batch", "status", "final",
+    "reason"}``: ``label`` is ``"true"`` or ``"false"`` by the factor id (``outliers.py``), ``final`` the closure's
+    status at the end of the stream."""
+    final = {r.spec.id: r.status for r in session.records if r.candidate is not None}
+    return [{**fields, "id": d.id, "label": "false" if is_false(d.id) else "true" if is_true(d.id) else None,
+             "batch": d.batch, "status": d.status, "final": final.get(d.id), "reason": d.reason}
+            for d in session.decisions]
+
+
 def run(name: str, policy: str, outliers: float | int, seed: int = 0,
-        config: ConsistencyConfig | None = None, repeat: int = 1) -> dict:
+        config: ConsistencyConfig | None = None, repeat: int = 1, decisions: Path | None = None) -> dict:
+    """One row of the table; with ``decisions``, the last verifying stream's :func:`decision_log` is appended
+    to that file (JSON lines)."""
     graph = catalogue.load_graph(name)
     reference = _reference(name, graph)
     plain_stream = list(graph_stream(graph))
@@ -86,6 +104,11 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         times.append(_stream(batches, session))
     plain_s, stream_s = float(np.median(plain_times)), float(np.median(times))
     plain_poses = _PLAIN_POSES[name]
+    if decisions is not None:
+        decisions.parent.mkdir(parents=True, exist_ok=True)
+        with decisions.open("a", encoding="utf-8") as out:
+            for row in decision_log(session, dataset=name, policy=policy, outliers=outliers, seed=seed):
+                out.write(json.dumps(row, ensure_ascii=False) + "\n")
     closures = [r for r in session.records if r.candidate is not None]
     accepted_true = sum(1 for r in closures if r.status == "accepted" and is_true(r.spec.id))
     accepted_false = sum(1 for r in closures if r.status == "accepted" and is_false(r.spec.id))
@@ -117,12 +140,14 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset", action="append", help="catalogue name (repeatable with --sweep)")
+    parser.add_argument("--dataset", action="append",
+                        help="catalogue name or pose-graph file (repeatable with --sweep)")
     parser.add_argument("--policy", choices=POLICIES, default="random")
     parser.add_argument("--outliers", type=parse_outliers, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--sweep", action="store_true")
+    parser.add_argument("--decisions", type=Path, help="append every row's decision log here (JSON lines)")
     parser.add_argument("--repeat", type=int, default=1, help="streams of each kind, alternating; medians reported")
     parser.add_argument("--config", type=json.loads, default={},
                         help='ConsistencyConfig overrides as JSON, e.g. \'{"covariance": "newest"}\'')
@@ -137,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(args.dataset[0], args.policy, args.outliers)]
     rows = []
     for d, p, x in jobs:
-        rows.append(run(d, p, x, args.seed, config, args.repeat))
+        rows.append(run(d, p, x, args.seed, config, args.repeat, args.decisions))
         print(json.dumps(rows[-1]), flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

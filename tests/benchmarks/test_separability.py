@@ -3,34 +3,17 @@ convention, and the oracle table's counts, on small synthetic graphs (no shared 
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import gtsam
 import numpy as np
 import pytest
 
 from backend.io.graphs import Edge, PoseGraph, lift_planar_information
 from backend.replay import dataset_graph, initial_values
+from tests.benchmarks.helpers import load_benchmark
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _load(name: str):
-    """A module of benchmarks/ (not a package; its scripts import their neighbours by bare name)."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-_load("outliers")
-_load("report")
-sep = _load("separability")
+load_benchmark("outliers")
+load_benchmark("report")
+sep = load_benchmark("separability")
 
 SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])  # rad, m
 SIGMAS_XYT = np.array([0.05, 0.05, 0.01])  # m, m, rad
