@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import gtsam
@@ -19,18 +16,9 @@ from backend.session import Session
 from backend.validation import parse_factors
 from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians
 from backend.verification.geometry import PathCovariance
+from tests.benchmarks.helpers import load_benchmark
 
-
-def _load_outliers():
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "outliers.py"
-    spec = importlib.util.spec_from_file_location("outliers", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("outliers", module)
-    spec.loader.exec_module(module)
-    return module
-
-
-outliers = _load_outliers()
+outliers = load_benchmark("outliers")
 
 
 def _random_pose(rng) -> gtsam.Pose3:
