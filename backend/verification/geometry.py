@@ -248,6 +248,9 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
 #: add one each).
 WALKED_PATHS = 64
 
+#: Sets of factors to avoid whose active factors are remembered at once (a review asks with a few).
+HIDDEN_SETS = 16
+
 #: Graphs without some factors kept for reuse (each holds its shortest-path trees, at most MASKED_TREES).
 MASKED_GRAPHS = 4
 MASKED_TREES = 64
@@ -305,6 +308,7 @@ class PathCovariance:
         self._factors: list[gtsam.BetweenFactorPose3 | None] = []  # GTSAM factors, built by least_squares
         self._pair: dict[tuple[int, int], int] = {}  # both orders -> the pair's representative (first active)
         self._pair_edges: dict[tuple[int, int], list[int]] = {}  # (min, max) node -> all its factors
+        self._shared: set[int] = set()  # factors whose pair of poses holds another factor
         self._entries = _Entries()
         self.version = 0  # bumps when a path between existing poses can change (not for a new leaf)
         self._csr: tuple[int, int, csr_matrix] | None = None  # (version, nodes built, graph)
@@ -319,17 +323,22 @@ class PathCovariance:
         # own), most recent first; and which of them each hidden set maps to at the current (version, factors).
         self._masked: list[_Masked] = []
         self._masked_for: tuple[tuple[int, int], dict[tuple[int, ...], _Masked]] = ((-1, -1), {})
+        # the active factors of a set a search avoids, by the set, at (version, factors)
+        self._hidden_memo: tuple[tuple[int, int], dict[tuple[int, ...], tuple[int, ...]]] = ((-1, -1), {})
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, **self._caches()}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update({**state, **self._caches()})
+        if "_shared" not in state:  # saved before it was kept
+            self._shared = {e for edges in self._pair_edges.values() if len(edges) > 1 for e in edges}
 
     @staticmethod
     def _caches() -> dict:
         """Caches rebuilt on demand (not saved, and reset in a state saved by an older version)."""
-        return {"_factors": [], "_walked": ((-1, -1), {}), "_csr": None, "_held": set(), "_touched": []}
+        return {"_factors": [], "_walked": ((-1, -1), {}), "_csr": None, "_held": set(), "_touched": [],
+                "_hidden_memo": ((-1, -1), {})}
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -375,7 +384,10 @@ class PathCovariance:
         self._z.append(z)
         self._Z[edge] = z.matrix()
         self._active.append(True)
-        self._pair_edges.setdefault((min(u, v), max(u, v)), []).append(edge)
+        pair_edges = self._pair_edges.setdefault((min(u, v), max(u, v)), [])
+        pair_edges.append(edge)
+        if len(pair_edges) > 1:
+            self._shared.update(pair_edges)
         self._entries.add(u, v, edge)
         if (u, v) not in self._pair:
             self._pair[(u, v)] = self._pair[(v, u)] = edge
@@ -602,9 +614,23 @@ class PathCovariance:
         a, b = self._node.get(key_a), self._node.get(key_b)
         if a is None or b is None:
             return None
-        hidden = tuple(sorted(e for e in without if self._active[e]))
+        hidden = self._hidden(without)
         # without hidden factors, the graph's own lightest path, on its cached searches
         return self._masked_steps(a, b, hidden) if hidden else self._steps(a, b)
+
+    def _hidden(self, without: Collection[int]) -> tuple[int, ...]:
+        """The active factors of ``without``, sorted. Remembered until a factor comes or goes: a review asks with
+        the same provisional groups' factors again and again (w10000: 87,567 asks over 3,000 poses, of a few
+        thousand factors each, 3.9 of 148 s profiled in this filter)."""
+        key = tuple(without)
+        at = (self.version, self._n_edges)  # set_active bumps the version
+        if self._hidden_memo[0] != at or len(self._hidden_memo[1]) >= HIDDEN_SETS:
+            self._hidden_memo = (at, {})
+        memo = self._hidden_memo[1]
+        hidden = memo.get(key)
+        if hidden is None:
+            hidden = memo[key] = tuple(sorted(e for e in key if self._active[e]))
+        return hidden
 
     def _masked_steps(self, a: int, b: int, hidden: tuple[int, ...], fresh: bool = False
                       ) -> list[tuple[int, int]] | None:
@@ -647,11 +673,15 @@ class PathCovariance:
         another factor between the same poses)."""
         on = self._on[:self._n_edges].copy()
         pair: dict[tuple[int, int], int] = {}
+        seen = np.asarray(hidden, dtype=np.int64)
+        seen = seen[on[seen]]  # the hidden factors a search would see: their pairs' representatives
+        on[seen] = False
+        if not self._shared:
+            return on, pair
         hide = set(hidden)
-        for e in hidden:
-            if not on[e]:
-                continue
-            on[e] = False
+        # only a factor that shares its pair of poses can hand the search another one (w10000: thousands of
+        # hidden factors a group check, a Python step each cost 10 of its 122 s profiled over 3,000 poses)
+        for e in self._shared.intersection(seen.tolist()):
             u, v = int(self._u[e]), int(self._v[e])
             other = next((o for o in self._pair_edges[(min(u, v), max(u, v))]
                           if self._active[o] and o not in hide), None)

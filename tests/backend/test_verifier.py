@@ -416,6 +416,55 @@ def test_a_graph_without_some_factors_is_reused_only_while_it_keeps_the_same_fac
     check(hidden)
 
 
+def test_a_search_without_some_factors_sees_the_next_factor_between_their_poses():
+    """Hiding factors from a search (``_mask``) hides each pair of poses' representative and shows, in its place,
+    the pair's first other active factor that is not hidden, as a factor-by-factor walk over the hidden ones
+    does; the same in a state saved before the verifier kept which factors share their poses."""
+    import pickle
+
+    rng = np.random.default_rng(11)
+    n = 40
+    poses = {k: _random_pose(rng) for k in range(n)}
+    paths = PathCovariance()
+    for k in range(1, n):
+        paths.add(k - 1, k, np.eye(6), poses[k], poses[k - 1].between(poses[k]))
+    for _ in range(120):  # closures, a third of them between poses that have a factor already
+        u, v = (sorted(map(int, rng.choice(n, 2, replace=False))) if rng.random() > 0.3 else
+                (int(paths._u[e := int(rng.integers(paths._n_edges))]), int(paths._v[e])))
+        paths.add(paths._keys[u], paths._keys[v], np.eye(6), poses[v], poses[u].between(poses[v]))
+    for e in rng.choice(paths._n_edges, 30, replace=False):
+        paths.set_active(int(e), False)
+
+    def walked(hidden):
+        on, pair, hide = paths._on[:paths._n_edges].copy(), {}, set(hidden)
+        for e in hidden:
+            if on[e]:
+                on[e] = False
+                u, v = int(paths._u[e]), int(paths._v[e])
+                other = next((o for o in paths._pair_edges[(min(u, v), max(u, v))]
+                              if paths._active[o] and o not in hide), None)
+                if other is not None:
+                    on[other] = True
+                    pair[(u, v)] = pair[(v, u)] = other
+        return on, pair
+
+    state = paths.__getstate__()
+    del state["_shared"]
+    older = PathCovariance.__new__(PathCovariance)
+    older.__setstate__(pickle.loads(pickle.dumps(state)))
+    assert older._shared == paths._shared and paths._shared
+    shown = 0
+    for _ in range(50):
+        active = [e for e in range(paths._n_edges) if paths._active[e]]
+        hidden = tuple(sorted(map(int, rng.choice(active, int(rng.integers(1, 40)), replace=False))))
+        want_on, want_pair = walked(hidden)
+        shown += bool(want_pair)
+        for p in (paths, older):
+            on, pair = p._mask(hidden)
+            assert np.array_equal(on, want_on) and pair == want_pair
+    assert shown  # some hidden representative handed the search another factor
+
+
 def test_path_graph_is_scipys_csr_of_the_active_factors():
     """The path graph, patched as factors come and go, is bit for bit scipy's COO to CSR conversion of the active
     factors in both directions (so Dijkstra settles nodes, and breaks ties, as it did on that matrix)."""
