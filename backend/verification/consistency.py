@@ -19,8 +19,12 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    consistent set wins, the rest wait, and while a closure that won over one stands, its strong gate alone does
    not accept it). A candidate passing a *weak* gate (its poses are linked only by a long,
    uncertain path) waits for support: it is accepted when a mutually consistent set (PCM maximum clique) of at
-   least ``min_support`` candidates holds it, and rejected after ``max_pending_reviews``; pending candidates are
-   re-gated every ``regate_every`` reviews if a closure came or went (accepted closures tighten the paths).
+   least ``min_support`` candidates holds it, or (``support_share``, off by default) when it agrees with that
+   share of the clique's members (the clique is often the recent accepted closures themselves, one of which may
+   refuse a true candidate whose cycle with it runs through a bent stretch of the estimate), and rejected after
+   ``max_pending_reviews``;
+   pending candidates are re-gated every ``regate_every`` reviews if a closure came or went (accepted closures
+   tighten the paths).
 4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
 5. Fit check: after each update, closures accepted within ``recent_batches`` (and every accepted closure
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
@@ -184,6 +188,15 @@ class ConsistencyConfig(BaseModel):
                                    "exceeds this multiple of the measurement's along some direction.")
     min_support: int = Field(default=3, ge=1, description="A weak-gated candidate needs a mutually consistent set "
                              "of at least this many candidates (itself included).")
+    support_share: float = Field(default=0.0, ge=0, le=1, description="A weakly gated candidate outside the "
+                                 "maximum clique joins a consistent set with the clique's members it agrees with "
+                                 "when they are this share of the clique (0: never). Measured at 0.8 (seed 1): "
+                                 "manhattan random 10 % recall 0.963 -> 0.981, ATE 0.894 -> 0.848 m; local-group "
+                                 "500 % 59 -> 58 false, recall 0.944 -> 0.968, ATE 0.965 -> 0.868 m; local 500 % 12 "
+                                 "-> 14 false, ATE 0.795 -> 0.854 m; intel unchanged; but on garage random 500 % "
+                                 "the stream took another path whose pools sent the maximum-clique search past 17 "
+                                 "minutes (against 105 s): off until the search is bounded. See "
+                                 ":meth:`ConsistencyVerifier._agreeing`.")
     max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
     max_pool: int = Field(default=256, ge=1, description="Most recent pending candidates in a clique search; older "
                           "ones wait outside it until they expire. Garage local 500 % had 700-1,600 pending by pose "
@@ -928,12 +941,18 @@ class ConsistencyVerifier(Verifier):
                 why = f"{self._d2_text(d2)} ≤ {self._gate_of(ratio)[0]:.1f}, {power}"
                 joins = index in clique and len(clique) >= self.config.min_support and (
                     not entry.fitted or candidates >= self.config.min_support)
+                agreeing = None if strong or joins or entry.fitted else self._agreeing(index, clique)
                 among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
-                if not beaten and (strong or joins):
-                    if not strong:
-                        entry.group = self._group_of(clique)
-                    changes.append(self._accept(entry, f"{why}; in a mutually consistent set of {len(clique)} "
-                                                f"(PCM maximum clique over {len(pool)})"))
+                if not beaten and (strong or joins or agreeing):
+                    if agreeing:
+                        entry.group = self._group_of({index, *agreeing})
+                        why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over "
+                                f"{len(pool)} (PCM)")
+                    else:
+                        if not strong:
+                            entry.group = self._group_of(clique)
+                        why += f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {len(pool)})"
+                    changes.append(self._accept(entry, why))
                 elif entry.reviews >= self.config.max_pending_reviews:
                     entry.timed_out, entry.rejected_r2 = abs(entry.timed_out) + 1, None
                     changes.append(self._set(entry, Status.REJECTED,
@@ -947,6 +966,23 @@ class ConsistencyVerifier(Verifier):
                                              f"{self.config.min_support} (largest now {len(clique)}{among})"))
         self._pending = still
         return [c for c in changes if c is not None]
+
+    def _agreeing(self, index: int, clique: set[int]) -> list[int] | None:
+        """The members of the maximum clique that a candidate outside it agrees with, if they are
+        ``support_share`` of it (``min_support - 1`` at least): with them it forms a consistent set, as they are one
+        (else None). While the pool holds few candidates the maximum clique is mostly the accepted closures that
+        support it, so a candidate that one of them refuses is left out of it and may time out although it agrees
+        with the rest of the map. Measured on manhattan (seed 1), candidates that timed out: the true ones agreed
+        with 80 % of the clique or more in 17 of 35 (random 10 %), 16 of 57 (local 500 %) and 26 of 57
+        (local-group 500 %), the false ones in 0, 1 of 86 and 1 of 64. Against the supports alone, false
+        members of a group on garage random-group 100 % agreed with all 15 of them and with few of the true
+        candidates that made up the rest of a clique of 99: they are not among its 80 %."""
+        share = self.config.support_share
+        if not share or len(clique) < self.config.min_support - 1:
+            return None
+        agree = sorted(j for j in clique if self._pair_ok(index, j))
+        return agree if len(agree) >= max(self.config.min_support - 1, math.ceil(share * len(clique) - 1e-9)) \
+            else None
 
     def _pair_ok(self, i: int, j: int) -> bool:
         """The cached PCM test of a pair, in either order, passed (untested: it does not)."""

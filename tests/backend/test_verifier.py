@@ -1116,6 +1116,40 @@ def test_a_closure_that_lost_to_a_standing_rival_is_not_accepted_by_a_clique(mon
     assert accepted == [0]
 
 
+@pytest.mark.parametrize(("agree", "share", "accepted"), [(4, 0.8, True), (3, 0.8, False), (4, 0.0, False),
+                                                          (2, 0.4, True), (1, 0.2, False)])
+def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with(monkeypatch, agree, share,
+                                                                                    accepted):
+    """``support_share``: the maximum clique over the pool is often the accepted closures that support it, so a
+    weakly gated candidate that one of them refuses is left out of it; it joins the members it agrees with when
+    they are ``support_share`` of the clique, and ``min_support - 1`` at least. Its group is the one of a member
+    it joins. Off (0) by default, nothing joins."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    z = gtsam.Pose3()
+    spec = parse_factors([_closure(0, 1, z, "c")])[0]
+    verifier = ConsistencyVerifier(ConsistencyConfig(support_share=share))
+    for index in range(6):
+        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6),
+                                          Status.PENDING if index == 0 else Status.ACCEPTED, 0, reviews=1)
+    verifier._accepted = [1, 2, 3, 4, 5]
+    verifier._groups[7] = (0, [1])
+    verifier._entries[1].group = 7
+    verifier._entries[0].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
+    verifier._pair_rows[0] = ({1, 2, 3, 4, 5}, set(range(1, 1 + agree)))
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: [1, 2, 3, 4, 5])
+    joined = []
+    monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: joined.append((e.group, why)))
+    verifier._pending = [0]
+    verifier._judge_pending()
+    assert bool(joined) == accepted and verifier._pending == ([] if accepted else [0])
+    if accepted:
+        assert joined == [(7, joined[0][1])] and f"agrees with {agree} of the maximum clique of 5" in joined[0][1]
+    assert ConsistencyConfig().support_share == 0
+
+
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
     """σ0² rising (or the stream turning clean) re-opens gate rejections whose d² would pass today's gate, but only
     the strict gate for those a weak gate rejected: measured on w10000 local-group 100 % (seed 1), 7 false
