@@ -22,9 +22,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    least ``min_support`` candidates holds it, or (``support_share``, off by default) when it agrees with that
    share of the clique's members (the clique is often the recent accepted closures themselves, one of which may
    refuse a true candidate whose cycle with it runs through a bent stretch of the estimate), and rejected after
-   ``max_pending_reviews``;
-   pending candidates are re-gated every ``regate_every`` reviews if a closure came or went (accepted closures
-   tighten the paths).
+   ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a closure came or
+   went (accepted closures tighten the paths).
 4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
 5. Fit check: after each update, closures accepted within ``recent_batches`` (and every accepted closure
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
@@ -944,14 +943,11 @@ class ConsistencyVerifier(Verifier):
                 agreeing = None if strong or joins or entry.fitted else self._agreeing(index, clique)
                 among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
                 if not beaten and (strong or joins or agreeing):
-                    if agreeing:
-                        entry.group = self._group_of({index, *agreeing})
-                        why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over "
-                                f"{len(pool)} (PCM)")
-                    else:
-                        if not strong:
-                            entry.group = self._group_of(clique)
-                        why += f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {len(pool)})"
+                    if not strong:
+                        entry.group = self._group_of({index, *agreeing} if agreeing else clique)
+                    why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over {len(pool)} "
+                            "(PCM)" if agreeing else
+                            f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {len(pool)})")
                     changes.append(self._accept(entry, why))
                 elif entry.reviews >= self.config.max_pending_reviews:
                     entry.timed_out, entry.rejected_r2 = abs(entry.timed_out) + 1, None
@@ -980,7 +976,7 @@ class ConsistencyVerifier(Verifier):
         share = self.config.support_share
         if not share or len(clique) < self.config.min_support - 1:
             return None
-        agree = sorted(j for j in clique if self._pair_ok(index, j))
+        agree = [j for j in clique if self._pair_ok(index, j)]
         return agree if len(agree) >= max(self.config.min_support - 1, math.ceil(share * len(clique) - 1e-9)) \
             else None
 
