@@ -13,17 +13,17 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    direction, 2-30x in its loosest, 0.09 ms a query, against 3.5 ms for iSAM2's ``jointMarginalCovariance``
    there and 90-500 ms on sphere2500). ``"newest"`` uses the later pose's marginal (4,800x too loose at intel
    pose 1077), ``"joint"`` the exact joint marginal (tests, small graphs).
-3. A candidate passing a *strong* gate (prediction variance at most ``weak_gate_ratio`` times the
-   measurement's in every direction) is accepted, after a pairwise-consistency check against the other strong
-   candidates of its batch (competing hypotheses of one edge cannot both be right: the largest mutually
-   consistent set wins, the rest wait, and while a closure that won over one stands, its strong gate alone does
-   not accept it). A candidate passing a *weak* gate (its poses are linked only by a long,
-   uncertain path) waits for support: it is accepted when a mutually consistent set (PCM maximum clique) of at
-   least ``min_support`` candidates holds it, or (``support_share``, off by default) when it agrees with that
-   share of the clique's members (the clique is often the recent accepted closures themselves, one of which may
-   refuse a true candidate whose cycle with it runs through a bent stretch of the estimate), and rejected after
-   ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a closure came or
-   went (accepted closures tighten the paths).
+3. A candidate passing a *strong* gate (prediction variance at most ``weak_gate_ratio`` times the measurement's
+   in every direction) is accepted, after a pairwise-consistency check against the other strong candidates of
+   its batch (competing hypotheses of one edge cannot both be right: the largest mutually consistent set wins,
+   the rest wait, and while a closure that won over one stands, its strong gate alone does not accept it). A
+   candidate passing a *weak* gate (its poses are linked only by a long, uncertain path) waits for support: it
+   is accepted when a mutually consistent set (PCM maximum clique, the search bounded by ``clique_budget``
+   nodes) of at least ``min_support`` candidates holds it, or (``support_share``, off by default) when it agrees
+   with that share of the clique's members (the clique is often the recent accepted closures themselves, one of
+   which may refuse a true candidate whose cycle with it runs through a bent stretch of the estimate), and
+   rejected after ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a
+   closure came or went (accepted closures tighten the paths).
 4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
 5. Fit check: after each update, closures accepted within ``recent_batches`` (and every accepted closure
    every ``full_check_every`` updates) are re-tested with their whitened residual ``eᵀR⁻¹e``; one above the
@@ -189,13 +189,20 @@ class ConsistencyConfig(BaseModel):
                              "of at least this many candidates (itself included).")
     support_share: float = Field(default=0.0, ge=0, le=1, description="A weakly gated candidate outside the "
                                  "maximum clique joins a consistent set with the clique's members it agrees with "
-                                 "when they are this share of the clique (0: never). Measured at 0.8 (seed 1): "
-                                 "manhattan random 10 % recall 0.963 -> 0.981, ATE 0.894 -> 0.848 m; local-group "
-                                 "500 % 59 -> 58 false, recall 0.944 -> 0.968, ATE 0.965 -> 0.868 m; local 500 % 12 "
-                                 "-> 14 false, ATE 0.795 -> 0.854 m; intel unchanged; but on garage random 500 % "
-                                 "the stream took another path whose pools sent the maximum-clique search past 17 "
-                                 "minutes (against 105 s): off until the search is bounded. See "
+                                 "when they are this share of the clique (0: never). Measured at 0.8 (seed 1, side "
+                                 "by side with 0): manhattan ATE lower on 16 of 17 rows (random 10 % 0.894 -> 0.848 "
+                                 "m, recall 0.963 -> 0.981; local 500 % 0.795 -> 0.854 m) but random 500 % 0 -> 1 "
+                                 "false: a false closure that fits the estimate agrees with every support, since "
+                                 "the pairwise test reads the estimate, so the share adds little to the weak gate; "
+                                 "intel identical on all 17 rows; garage random 500 % ATE 1.013 -> 0.298 mm "
+                                 "(outlier-free), no false. Off until a share says more than the gate. See "
                                  ":meth:`ConsistencyVerifier._agreeing`.")
+    clique_budget: int = Field(default=20_000, ge=1, description="Nodes a maximum-clique search may visit; past "
+                               "them the best clique found is taken (the branch cut completed greedily) and the "
+                               "reason says so. 30-70 µs a node on random pools of 120-250 at density 0.8-0.9 "
+                               "(0.6-1.4 s at 20,000). Garage local 500 % (seed 1): 1,815 searches, 55 s of a "
+                               "157 s stream, the largest 50,572 nodes (4.0 s, pool 259, clique 43; cut at 20,000 "
+                               "it returns the same clique, every decision identical); the next 6,583.")
     max_support: int = Field(default=15, ge=0, description="Most recent accepted closures in a clique search.")
     max_pool: int = Field(default=256, ge=1, description="Most recent pending candidates in a clique search; older "
                           "ones wait outside it until they expire. Garage local 500 % had 700-1,600 pending by pose "
@@ -319,6 +326,28 @@ def _between_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[
     return e, h, gtsam.Pose3.LogmapDerivative(e)
 
 
+def _colour_bounds(options: int, adj: list[int]) -> tuple[list[int], list[int]]:
+    """The positions set in ``options`` (ascending), and for each the size of the largest clique that the options
+    from it on can hold at most: the colours among them of a greedy colouring (Tomita's bound). Classes are peeled
+    from the highest position down, so the last options take the first colours and a suffix's bound stays low."""
+    colour: dict[int, int] = {}
+    left, c = options, 0
+    while left:
+        c += 1
+        q = left
+        while q:
+            v = q.bit_length() - 1
+            colour[v] = c
+            q &= ~adj[v] & ~(1 << v)
+            left &= ~(1 << v)
+    verts = sorted(colour)
+    bound, top = [0] * len(verts), 0
+    for k in range(len(verts) - 1, -1, -1):
+        top = max(top, colour[verts[k]])
+        bound[k] = min(top, len(verts) - k)
+    return verts, bound
+
+
 def _jacobian_a(h: gtsam.Pose3, H_b: np.ndarray) -> np.ndarray:
     return -H_b @ h.inverse().AdjointMap()
 
@@ -406,7 +435,8 @@ class ConsistencyVerifier(Verifier):
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
-        self._clique_memo: tuple[tuple[int, ...], set[int]] = ((), set())
+        self._clique_memo: tuple[tuple[int, ...], set[int], bool] = ((), set(), False)  # (pool, clique, cut)
+        self._clique_cut = False  # the last clique search stopped at clique_budget
         self._view: MarginalView | None = None
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
         self._sorted_window: tuple[int, list[float]] | None = None  # (len(_units), its window sorted): a cache
@@ -449,7 +479,8 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0})
+                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0,
+                              "_clique_memo": ((), set(), False), "_clique_cut": False})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -921,8 +952,9 @@ class ConsistencyVerifier(Verifier):
             pool = [i for i, _, _ in weak][-self.config.max_pool:] + support[::-1]
             key = tuple(pool)
             if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
-                self._clique_memo = (key, set(self._max_clique(pool)))
-            clique = self._clique_memo[1]
+                self._clique_memo = (key, set(self._max_clique(pool)), self._clique_cut)
+            _, clique, cut = self._clique_memo
+            over = f"{len(pool)}{f', the search cut at {self.config.clique_budget:,} nodes' if cut else ''}"
             # a candidate that fits the estimate is consistent with every support (the pairwise test reads the
             # estimate), so one judged again after a time-out because it fits must find its set among the candidates
             candidates = len(clique - set(support))
@@ -945,9 +977,9 @@ class ConsistencyVerifier(Verifier):
                 if not beaten and (strong or joins or agreeing):
                     if not strong:
                         entry.group = self._group_of({index, *agreeing} if agreeing else clique)
-                    why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over {len(pool)} "
+                    why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over {over} "
                             "(PCM)" if agreeing else
-                            f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {len(pool)})")
+                            f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {over})")
                     changes.append(self._accept(entry, why))
                 elif entry.reviews >= self.config.max_pending_reviews:
                     entry.timed_out, entry.rejected_r2 = abs(entry.timed_out) + 1, None
@@ -1475,7 +1507,9 @@ class ConsistencyVerifier(Verifier):
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
-        pool's order (positions as bits)."""
+        pool's order (positions as bits), bounded by greedy colourings (:func:`_colour_bounds`). Past
+        ``clique_budget`` nodes it returns the largest clique found, the branch it cut completed greedily, and sets
+        ``_clique_cut``."""
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
         at: dict[int, list[int]] = {}  # positions of each candidate in the pool
@@ -1508,23 +1542,32 @@ class ConsistencyVerifier(Verifier):
                         adj[p] |= 1 << q
                         adj[q] |= 1 << p
         best: list[int] = []
+        nodes = 0
 
         def expand(clique: list[int], options: int) -> None:
-            nonlocal best
-            size = options.bit_count()
-            if len(clique) + size <= len(best):
+            nonlocal best, nodes
+            nodes += 1
+            if nodes > budget:  # out of budget: the first branch cut is completed greedily, in pool order
+                while nodes == budget + 1 and options:
+                    v = (options & -options).bit_length() - 1
+                    clique, options = clique + [v], options & adj[v]
+                best = clique if len(clique) > len(best) else best
+                return
+            if len(clique) + options.bit_count() <= len(best):
                 return
             if not options:
                 best = clique
                 return
-            for k in range(size):  # options in ascending position
-                if len(clique) + size - k <= len(best):
+            verts, bound = _colour_bounds(options, adj)
+            for v, b in zip(verts, bound, strict=True):  # options in ascending position
+                if len(clique) + b <= len(best):
                     return
-                v = (options & -options).bit_length() - 1
                 options &= options - 1  # what follows v
                 expand(clique + [v], options & adj[v])
 
+        budget = self.config.clique_budget
         expand([], (1 << n) - 1)
+        self._clique_cut = nodes > budget
         return [indices[k] for k in best]
 
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:

@@ -1398,6 +1398,36 @@ def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch
                                                <= verifier.strict_gate) for a, b in reference)
 
 
+@pytest.mark.parametrize("budget", [1, 5, 40, 10**9])
+def test_a_clique_search_out_of_budget_returns_a_clique_found_greedily_in_pool_order(monkeypatch, budget):
+    """A dense pool's clique search is exponential: ``clique_budget`` nodes bound it, and out of budget it returns
+    the largest clique it found, completing the branch it cut greedily in pool order (so never less than the
+    greedy clique of the pool). Within budget it is the first largest clique in pool order, and says whether it
+    was cut."""
+    rng = np.random.default_rng(5)
+    n = 60
+    verdict = {(i, j): bool(rng.random() < 0.8) for i in range(n) for j in range(i + 1, n)}
+    monkeypatch.setattr(ConsistencyVerifier, "_pairs_d2", lambda self, pairs: np.array(
+        [0.0 if verdict[(min(i.index, j.index), max(i.index, j.index))] else np.inf for i, j in pairs]))
+    verifier = ConsistencyVerifier(ConsistencyConfig(clique_budget=budget))
+    verifier._entries = {i: SimpleNamespace(candidate=SimpleNamespace(index=i)) for i in range(n)}
+    pool = [int(i) for i in rng.permutation(n)]
+    found = verifier._max_clique(pool)
+    assert all(verdict[(min(a, b), max(a, b))] for k, a in enumerate(found) for b in found[k + 1:])
+    greedy: list[int] = []
+    for i in pool:
+        if all(verdict[(min(i, j), max(i, j))] for j in greedy):
+            greedy.append(i)
+    exact = _reference_max_clique({}, pool, lambda i, j: 0.0 if verdict[(min(i, j), max(i, j))] else np.inf,
+                                  verifier.strict_gate)
+    assert len(greedy) <= len(found) <= len(exact)
+    assert verifier._clique_cut == (budget < 10**9)
+    if budget == 1:
+        assert found == greedy
+    if not verifier._clique_cut:
+        assert found == exact
+
+
 def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it(monkeypatch):
     """At the strict quantiles a gate rejection's reason names the strict gate at any gate power, so the power (an
     eigenvalue problem) waits until σ0² or a clean stream could turn the rejection: then a strong gate is judged
