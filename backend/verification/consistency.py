@@ -326,26 +326,19 @@ def _between_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[
     return e, h, gtsam.Pose3.LogmapDerivative(e)
 
 
-def _colour_bounds(options: int, adj: list[int]) -> tuple[list[int], list[int]]:
-    """The positions set in ``options`` (ascending), and for each the size of the largest clique that the options
-    from it on can hold at most: the colours among them of a greedy colouring (Tomita's bound). Classes are peeled
-    from the highest position down, so the last options take the first colours and a suffix's bound stays low."""
-    colour: dict[int, int] = {}
-    left, c = options, 0
-    while left:
-        c += 1
-        q = left
-        while q:
-            v = q.bit_length() - 1
-            colour[v] = c
-            q &= ~adj[v] & ~(1 << v)
-            left &= ~(1 << v)
-    verts = sorted(colour)
-    bound, top = [0] * len(verts), 0
-    for k in range(len(verts) - 1, -1, -1):
-        top = max(top, colour[verts[k]])
-        bound[k] = min(top, len(verts) - k)
-    return verts, bound
+def _peel(left: int, adj: list[int]) -> tuple[int, int]:
+    """One colour class of a greedy colouring of the positions set in ``left``, taken from the highest position
+    down: (its highest position, ``left`` without the class). Peeled one after the other, the classes' highest
+    positions descend, so the options from a position on hold a clique of at most as many vertices as there are
+    classes whose highest position is at or above it (Tomita's colouring bound)."""
+    top = left.bit_length() - 1
+    q = left
+    while q:
+        v = q.bit_length() - 1
+        q &= ~adj[v]
+        q ^= 1 << v
+        left ^= 1 << v
+    return top, left
 
 
 def _jacobian_a(h: gtsam.Pose3, H_b: np.ndarray) -> np.ndarray:
@@ -1507,7 +1500,7 @@ class ConsistencyVerifier(Verifier):
 
     def _max_clique(self, indices: list[int]) -> list[int]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
-        pool's order (positions as bits), bounded by greedy colourings (:func:`_colour_bounds`). Past
+        pool's order (positions as bits), bounded by greedy colourings (:func:`_peel`). Past
         ``clique_budget`` nodes it returns the largest clique found, the branch it cut completed greedily, and sets
         ``_clique_cut``."""
         cands = [self._entries[i].candidate for i in indices]
@@ -1558,9 +1551,15 @@ class ConsistencyVerifier(Verifier):
             if not options:
                 best = clique
                 return
-            verts, bound = _colour_bounds(options, adj)
-            for v, b in zip(verts, bound, strict=True):  # options in ascending position
-                if len(clique) + b <= len(best):
+            tops: list[int] = []  # highest position of each colour class of the options, peeled as needed
+            left = options
+            while options:  # options in ascending position
+                need = max(len(best) - len(clique), 0)  # a branch must add more than this
+                while len(tops) <= need and left:
+                    top, left = _peel(left, adj)
+                    tops.append(top)
+                v = (options & -options).bit_length() - 1
+                if options.bit_count() <= need or len(tops) <= need or tops[need] < v:
                     return
                 options &= options - 1  # what follows v
                 expand(clique + [v], options & adj[v])

@@ -15,6 +15,7 @@ from backend.replay import wire_pose
 from backend.session import Session
 from backend.validation import parse_factors
 from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians
+from backend.verification.consistency import _peel
 from backend.verification.geometry import PathCovariance
 from tests.benchmarks.helpers import load_benchmark
 
@@ -1426,6 +1427,34 @@ def test_a_clique_search_out_of_budget_returns_a_clique_found_greedily_in_pool_o
         assert found == greedy
     if not verifier._clique_cut:
         assert found == exact
+
+
+def test_peeled_colour_classes_partition_the_options_into_independent_sets_with_descending_tops():
+    """The colouring bound's classes: each is an independent set holding the highest position left, so the tops
+    descend, and no clique among the options from a position on has more vertices than the classes whose top is
+    at or above it (checked against brute force on a small random graph)."""
+    rng = np.random.default_rng(3)
+    n = 14
+    adj = [0] * n
+    for i in range(n):
+        for j in range(i + 1, n):
+            if rng.random() < 0.6:
+                adj[i] |= 1 << j
+                adj[j] |= 1 << i
+    left, tops, members = (1 << n) - 1, [], []
+    while left:
+        top, rest = _peel(left, adj)
+        cls = left & ~rest
+        assert top == left.bit_length() - 1 and cls >> top & 1
+        assert all(not (adj[v] & cls) for v in range(n) if cls >> v & 1)  # independent
+        tops.append(top)
+        members.append(cls)
+        left = rest
+    assert tops == sorted(tops, reverse=True) and sum(c.bit_count() for c in members) == n
+    cliques = [m for m in range(1, 1 << n) if all(m & ~(1 << v) & ~adj[v] == 0 for v in range(n) if m >> v & 1)]
+    for v in range(n):
+        largest = max((m >> v << v).bit_count() for m in cliques if m >> v << v == m)
+        assert largest <= sum(t >= v for t in tops)
 
 
 def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it(monkeypatch):
