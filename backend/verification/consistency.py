@@ -429,7 +429,6 @@ class ConsistencyVerifier(Verifier):
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
         self._clique_memo: tuple[tuple[int, ...], set[int], bool] = ((), set(), False)  # (pool, clique, cut)
-        self._clique_cut = False  # the last clique search stopped at clique_budget
         self._view: MarginalView | None = None
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
         self._sorted_window: tuple[int, list[float]] | None = None  # (len(_units), its window sorted): a cache
@@ -473,7 +472,7 @@ class ConsistencyVerifier(Verifier):
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
                               "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0,
-                              "_clique_memo": ((), set(), False), "_clique_cut": False})
+                              "_clique_memo": ((), set(), False)})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -521,7 +520,7 @@ class ConsistencyVerifier(Verifier):
                           f"gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
                           f"waiting for a consistent set of {self.config.min_support}")
         if strong:
-            clique = set(self._max_clique([i for i, _, _ in strong])) if len(strong) > 1 else {strong[0][0]}
+            clique = set(self._max_clique([i for i, _, _ in strong])[0]) if len(strong) > 1 else {strong[0][0]}
             for index, d2, ratio in strong:
                 entry = self._entries[index]
                 why = (f"{self._d2_text(d2)} ≤ {_chi2_text(self._gate_p, self.gate)}, "
@@ -945,7 +944,8 @@ class ConsistencyVerifier(Verifier):
             pool = [i for i, _, _ in weak][-self.config.max_pool:] + support[::-1]
             key = tuple(pool)
             if self._clique_memo[0] != key:  # pair results are cached, so the same pool has the same clique
-                self._clique_memo = (key, set(self._max_clique(pool)), self._clique_cut)
+                found, cut = self._max_clique(pool)
+                self._clique_memo = (key, set(found), cut)
             _, clique, cut = self._clique_memo
             over = f"{len(pool)}{f', the search cut at {self.config.clique_budget:,} nodes' if cut else ''}"
             # a candidate that fits the estimate is consistent with every support (the pairwise test reads the
@@ -1498,11 +1498,11 @@ class ConsistencyVerifier(Verifier):
         row[0].update(tested)
         row[1].update(passed)
 
-    def _max_clique(self, indices: list[int]) -> list[int]:
+    def _max_clique(self, indices: list[int]) -> tuple[list[int], bool]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
         pool's order (positions as bits), bounded by greedy colourings (:func:`_peel`). Past
-        ``clique_budget`` nodes it returns the largest clique found, the branch it cut completed greedily, and sets
-        ``_clique_cut``."""
+        ``clique_budget`` nodes it returns the largest clique found, the branch it cut completed greedily. Returns
+        the clique and whether the search was cut."""
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
         at: dict[int, list[int]] = {}  # positions of each candidate in the pool
@@ -1566,8 +1566,7 @@ class ConsistencyVerifier(Verifier):
 
         budget = self.config.clique_budget
         expand([], (1 << n) - 1)
-        self._clique_cut = nodes > budget
-        return [indices[k] for k in best]
+        return [indices[k] for k in best], nodes > budget
 
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:
         """Whitened residual² of ``entry`` at the current estimate, over σ0² when ``calibrated``."""

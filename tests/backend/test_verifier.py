@@ -1105,7 +1105,7 @@ def test_a_closure_that_lost_to_a_standing_rival_is_not_accepted_by_a_clique(mon
         verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6), Status.PENDING, 0, reviews=1)
     entry, rival = verifier._entries[0], verifier._entries[1]
     entry.gated, entry.rivals, rival.status = (verifier._paths.version, 1.0, ratio), (1,), Status.ACCEPTED
-    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: [0, 2, 3])
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: ([0, 2, 3], False))
     accepted = []
     monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: accepted.append(e.candidate.index))
     verifier._pending = [0]
@@ -1140,7 +1140,7 @@ def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with
     verifier._entries[1].group = 7
     verifier._entries[0].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
     verifier._pair_rows[0] = ({1, 2, 3, 4, 5}, set(range(1, 1 + agree)))
-    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: [1, 2, 3, 4, 5])
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: ([1, 2, 3, 4, 5], False))
     joined = []
     monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: joined.append((e.group, why)))
     verifier._pending = [0]
@@ -1387,7 +1387,7 @@ def test_the_clique_search_is_the_first_largest_clique_in_pool_order(monkeypatch
     for _ in range(60):
         pool = [int(i) for i in rng.choice(40, int(rng.integers(1, 25)))]  # with repeats, in any order
         want = _reference_max_clique(reference, pool, lambda i, j: d2[(i, j)], verifier.strict_gate)
-        assert verifier._max_clique(pool) == want
+        assert verifier._max_clique(pool) == (want, False)
         rows: dict[int, tuple[set[int], set[int]]] = {}
         for (a, b), v in reference.items():
             row = rows.setdefault(a, (set(), set()))
@@ -1413,7 +1413,7 @@ def test_a_clique_search_out_of_budget_returns_a_clique_found_greedily_in_pool_o
     verifier = ConsistencyVerifier(ConsistencyConfig(clique_budget=budget))
     verifier._entries = {i: SimpleNamespace(candidate=SimpleNamespace(index=i)) for i in range(n)}
     pool = [int(i) for i in rng.permutation(n)]
-    found = verifier._max_clique(pool)
+    found, cut = verifier._max_clique(pool)
     assert all(verdict[(min(a, b), max(a, b))] for k, a in enumerate(found) for b in found[k + 1:])
     greedy: list[int] = []
     for i in pool:
@@ -1422,10 +1422,10 @@ def test_a_clique_search_out_of_budget_returns_a_clique_found_greedily_in_pool_o
     exact = _reference_max_clique({}, pool, lambda i, j: 0.0 if verdict[(min(i, j), max(i, j))] else np.inf,
                                   verifier.strict_gate)
     assert len(greedy) <= len(found) <= len(exact)
-    assert verifier._clique_cut == (budget < 10**9)
+    assert cut == (budget < 10**9)
     if budget == 1:
         assert found == greedy
-    if not verifier._clique_cut:
+    if not cut:
         assert found == exact
 
 
