@@ -378,6 +378,39 @@ class _Entry:
         return self.candidate.T_from_to.matrix()
 
 
+class _Measures:
+    """Every judged candidate's ends, measurement and information, stacked in rows as a full check first meets
+    them: a full check takes thousands of closures' residuals at once, and stacking their Python objects anew
+    each time (``np.array`` of ends, ``Z`` and ``info``) cost 5 ms a check on intel random-group 500 %."""
+
+    def __init__(self) -> None:
+        self._row: dict[int, int] = {}  # candidate index -> row
+        self.ends = np.zeros((0, 2), dtype=np.uint64)
+        self.Z = np.zeros((0, 4, 4))
+        self.info = np.zeros((0, 6, 6))
+
+    def rows(self, entries: list[_Entry]) -> np.ndarray:
+        """The rows of ``entries``, those not stacked yet added."""
+        row = self._row
+        new = list({e.candidate.index: e for e in entries if e.candidate.index not in row}.values())
+        if new:
+            n = len(row)
+            for k, e in enumerate(new):
+                row[e.candidate.index] = n + k
+            self._grow(n + len(new))
+            self.ends[n:n + len(new)] = [(e.candidate.key_from, e.candidate.key_to) for e in new]
+            self.Z[n:n + len(new)] = [e.Z for e in new]
+            self.info[n:n + len(new)] = [e.info for e in new]
+        return np.fromiter((row[e.candidate.index] for e in entries), dtype=np.int64, count=len(entries))
+
+    def _grow(self, n: int) -> None:
+        if n > len(self.ends):  # doubling: a stream adds candidates a few at a time
+            size = max(n, 2 * len(self.ends), 256)
+            self.ends = np.concatenate([self.ends, np.zeros((size - len(self.ends), 2), dtype=np.uint64)])
+            self.Z = np.concatenate([self.Z, np.zeros((size - len(self.Z), 4, 4))])
+            self.info = np.concatenate([self.info, np.zeros((size - len(self.info), 6, 6))])
+
+
 class MarginalView(SessionView, Protocol):
     """What this verifier needs beyond :class:`SessionView`."""
 
@@ -423,6 +456,7 @@ class ConsistencyVerifier(Verifier):
         self._pair_rows: dict[int, tuple[set[int], set[int]]] = {}
         self._paths = PathCovariance()
         self._stacked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # every pose, at a full review
+        self._measures: _Measures | None = None  # the judged candidates' measurements, stacked: a cache
         self._status_changes = 0
         self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _leaning's
         self._cursor = 0
@@ -460,7 +494,7 @@ class ConsistencyVerifier(Verifier):
     def export_state(self) -> dict:
         state = dict(self.__dict__)
         state["_view"], state["_poses"], state["_marginals"], state["_sorted_window"] = None, {}, {}, None
-        state["_stacked"] = None
+        state["_stacked"], state["_measures"] = None, None
         return state
 
     def restore_state(self, state: object) -> None:
@@ -472,7 +506,7 @@ class ConsistencyVerifier(Verifier):
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
                               "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0,
-                              "_clique_memo": ((), set(), False)})
+                              "_clique_memo": ((), set(), False), "_measures": None})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -1578,10 +1612,12 @@ class ConsistencyVerifier(Verifier):
         """:meth:`_residual2` of many entries at once, at a full review (every pose stacked)."""
         if not entries:
             return np.zeros(0)
-        ends = np.array([(e.candidate.key_from, e.candidate.key_to) for e in entries], dtype=np.uint64)
-        rows = np.searchsorted(self._stacked[0], ends)
-        return self._whitened2(rows[:, 0], rows[:, 1], np.array([e.Z for e in entries]),
-                               np.array([e.info for e in entries]))
+        if self._measures is None:
+            self._measures = _Measures()
+        m = self._measures
+        at = m.rows(entries)
+        rows = np.searchsorted(self._stacked[0], m.ends[at])
+        return self._whitened2(rows[:, 0], rows[:, 1], m.Z[at], m.info[at])
 
     def _whitened2(self, rows_a: np.ndarray, rows_b: np.ndarray, Z: np.ndarray, info: np.ndarray) -> np.ndarray:
         """Calibrated whitened residual² of between factors ``Z ≈ T_a⁻¹T_b`` (4x4, information ``info``) at the
@@ -1742,6 +1778,14 @@ def _covariance(noise: gtsam.noiseModel.Base) -> np.ndarray:
     return _moments(noise)[0]
 
 
+@lru_cache(maxsize=8)
+def _identity(n: int) -> np.ndarray:
+    """A read-only identity (``np.identity`` is a Python function over ``np.eye``: 1 % of intel's stream)."""
+    eye = np.identity(n)
+    eye.flags.writeable = False
+    return eye
+
+
 def _moments(noise: gtsam.noiseModel.Base) -> tuple[np.ndarray, np.ndarray]:
     """``(Σ, Σ⁻¹)`` of a Gaussian noise model (of a robust one's Gaussian)."""
     if isinstance(noise, gtsam.noiseModel.Robust):
@@ -1753,7 +1797,7 @@ def _moments(noise: gtsam.noiseModel.Base) -> tuple[np.ndarray, np.ndarray]:
         if len(_COVARIANCES) >= 4096:
             _COVARIANCES.clear()
         info = R.T @ R
-        cov = lapack_solve(info, np.identity(len(info)))
+        cov = lapack_solve(info, _identity(len(info)))
         if cov is None:
             raise np.linalg.LinAlgError("singular information matrix in a noise model")
         moments = _COVARIANCES[key] = (cov, info)

@@ -279,7 +279,8 @@ def _joined(ea: list[int], between: list[tuple[int, int]] | None, eb: list[int],
     """Steps up a's chain from child to parent, then ``between``, then down b's from parent to child."""
     if between is None:
         return None
-    return [(e, int(v[e])) for e in ea] + between + [(e, int(u[e])) for e in reversed(eb)]
+    down = eb[::-1]  # one gather each way, not a numpy scalar a step
+    return [*zip(ea, v[ea].tolist(), strict=True), *between, *zip(down, u[down].tolist(), strict=True)]
 
 
 class PathCovariance:
@@ -711,10 +712,13 @@ class PathCovariance:
         if steps is None:
             return None
         h = gtsam.Pose3()
-        for e, node in steps:
-            h = h.compose(self._z[e] if int(self._u[e]) == node else self._z[e].inverse())
-        W = self._C[[e for e, _ in steps]].sum(axis=0) if steps else np.zeros((6, 6))
-        return h, W
+        if not steps:
+            return h, np.zeros((6, 6))
+        edges = [e for e, _ in steps]
+        z = self._z
+        for e, (_, node), u in zip(edges, steps, self._u[edges].tolist(), strict=True):
+            h = h.compose(z[e] if u == node else z[e].inverse())
+        return h, self._C[edges].sum(axis=0)
 
     def relative(self, key_a: int, key_b: int, T_b: gtsam.Pose3) -> np.ndarray | None:
         """Upper bound on the covariance of ``T_a⁻¹T_b`` (right perturbation at b); None without a path."""

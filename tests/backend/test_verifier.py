@@ -1488,3 +1488,43 @@ def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_
     assert verifier._pending == [0] and verifier._gate_rejected == {1}
     assert [verifier._entries[i].weak for i in (0, 1)] == [False, True]
     assert all(verifier._entries[i].first_S is None for i in (0, 1))
+
+
+def test_stacked_residuals_are_each_closures_own_whatever_order_and_rows_they_were_stacked_in():
+    """A full check's residuals come from rows stacked as closures first meet one (``_Measures``): in any order,
+    with repeats and closures added between checks, each is the closure's own whitened residual²."""
+    from backend.verification.geometry import pose_arrays
+
+    session = _run(outliers.labelled_stream(_graph(), "random", 0.5, 3)[0])
+    verifier = session.verifier
+    verifier._begin(session)
+    verifier._stacked = pose_arrays(session.estimate())
+    entries = list(verifier._entries.values())
+    assert len(entries) > 20
+    rng = np.random.default_rng(0)
+    for picks in (entries[:5], [entries[7]] * 3 + entries[:9], list(rng.permutation(entries)), entries[::-1]):
+        np.testing.assert_allclose(verifier._residuals2(list(picks)),
+                                   [verifier._residual2(e) for e in picks], rtol=1e-9, atol=1e-12)
+    assert verifier.export_state()["_measures"] is None  # a cache: not in a checkpoint
+
+
+def test_measure_rows_hold_each_candidates_own_ends_measurement_and_information_past_growth():
+    from backend.verification.consistency import _Measures
+
+    rng = np.random.default_rng(1)
+
+    def entry(index):
+        cand = SimpleNamespace(index=index, key_from=10 * index, key_to=10 * index + 1 + int(rng.integers(5)))
+        return SimpleNamespace(candidate=cand, Z=rng.normal(size=(4, 4)), info=rng.normal(size=(6, 6)))
+
+    measures, every = _Measures(), []
+    for size in (3, 250, 1, 700):  # past the first 256 rows and a doubling
+        every += [entry(len(every) + k) for k in range(size)]
+        picks = [every[int(k)] for k in rng.integers(len(every), size=2 * size)]
+        at = measures.rows(picks)
+        assert at.dtype == np.int64 and len(at) == len(picks)
+        for e, row in zip(picks, at.tolist(), strict=True):
+            assert tuple(measures.ends[row]) == (e.candidate.key_from, e.candidate.key_to)
+            assert np.array_equal(measures.Z[row], e.Z) and np.array_equal(measures.info[row], e.info)
+    first = measures.rows(every[:10])
+    assert np.array_equal(measures.rows(every[:10]), first)  # a candidate keeps its row
