@@ -554,19 +554,20 @@ class ConsistencyVerifier(Verifier):
                           f"gate (prediction/measurement variance {ratio:.0f} > {self.config.weak_gate_ratio:g}); "
                           f"waiting for a consistent set of {self.config.min_support}")
         if strong:
-            clique = set(self._max_clique([i for i, _, _ in strong])[0]) if len(strong) > 1 else {strong[0][0]}
+            found, cut = self._max_clique([i for i, _, _ in strong]) if len(strong) > 1 else ([strong[0][0]], False)
+            clique = set(found)
             for index, d2, ratio in strong:
                 entry = self._entries[index]
                 why = (f"{self._d2_text(d2)} ≤ {_chi2_text(self._gate_p, self.gate)}, "
                        f"prediction/measurement variance {ratio:.1f}")
                 if index in clique:
                     self._accept(entry, why + (f", consistent with {len(clique) - 1} other(s) of its batch"
-                                               if len(strong) > 1 else ""))
+                                               f"{self._cut_text(cut)}" if len(strong) > 1 else ""))
                 else:
                     entry.rivals = tuple(j for j in sorted(clique) if not self._pair_ok(index, j))
                     self._pending.append(index)
                     self._set(entry, Status.PENDING, f"{_who(entry.candidate)}: {why} but inconsistent with a "
-                              f"larger consistent set of {len(clique)} in its batch")
+                              f"larger consistent set of {len(clique)} in its batch{self._cut_text(cut)}")
         for c in candidates:
             entry = self._entries[c.index]
             out.append(Decision(c, entry.status, entry.reason, entry.kernel))
@@ -835,6 +836,10 @@ class ConsistencyVerifier(Verifier):
         # eigvals' own LAPACK routine, as for the solve: the same floats, 41 against 96 µs with both
         return float(np.max(lapack.dgeev(M, compute_vl=0, compute_vr=0)[0]))
 
+    def _cut_text(self, cut: bool) -> str:
+        """What a reason adds when its maximum-clique search was cut at ``clique_budget``."""
+        return f", the search cut at {self.config.clique_budget:,} nodes" if cut else ""
+
     def _d2_text(self, d2: float) -> str:
         """A calibrated d² as the reasons quote it: with σ0² once it differs from 1."""
         return f"d²={d2:.1f}" if self.variance_factor == 1.0 else f"d²/σ0²={d2:.1f} (σ0²={self.variance_factor:.3g})"
@@ -981,7 +986,7 @@ class ConsistencyVerifier(Verifier):
                 found, cut = self._max_clique(pool)
                 self._clique_memo = (key, set(found), cut)
             _, clique, cut = self._clique_memo
-            over = f"{len(pool)}{f', the search cut at {self.config.clique_budget:,} nodes' if cut else ''}"
+            over = f"{len(pool)}{self._cut_text(cut)}"
             # a candidate that fits the estimate is consistent with every support (the pairwise test reads the
             # estimate), so one judged again after a time-out because it fits must find its set among the candidates
             candidates = len(clique - set(support))

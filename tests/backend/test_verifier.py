@@ -1528,3 +1528,24 @@ def test_measure_rows_hold_each_candidates_own_ends_measurement_and_information_
             assert np.array_equal(measures.Z[row], e.Z) and np.array_equal(measures.info[row], e.info)
     first = measures.rows(every[:10])
     assert np.array_equal(measures.rows(every[:10]), first)  # a candidate keeps its row
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_a_batch_whose_clique_search_was_cut_says_so_in_its_reasons(monkeypatch, cut):
+    """The strong candidates of one batch are judged by the same bounded clique search as a review's pool; when it
+    was cut, the reasons of the closures it accepted and of those it left pending say so."""
+    search = ConsistencyVerifier._max_clique
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique",
+                        lambda self, indices: (search(self, indices)[0], cut))
+    truth = _truth(60)
+    z = truth[10].between(truth[50]).compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.4, 0])))
+    extra = {50: [_closure(11, 50, truth[11].between(truth[50]), "true-x"), _closure(10, 50, z, "false-x")]}
+    session = _run(_with_extra(_graph(), extra))
+    said: dict[str, str] = {}
+    for d in session.decisions:  # their batch's decisions: the first of each
+        if d.id in ("true-x", "false-x"):
+            said.setdefault(d.id, d.reason)
+    assert "consistent with 1 other(s) of its batch" in said["true-x"]
+    assert "inconsistent with a larger consistent set of 2" in said["false-x"]
+    text = f"the search cut at {ConsistencyConfig().clique_budget:,} nodes"
+    assert all((text in reason) == cut for reason in said.values())
