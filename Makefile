@@ -18,8 +18,9 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/posegraphd serve
 
+# One worker per core; worksteal balances the few long verifier tests (tens of seconds each) against the rest.
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist worksteal
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ingest.py --dataset intel --dataset garage --dataset manhattan --dataset sphere2500 --dataset w10000 --json out/bench/ingest.json
