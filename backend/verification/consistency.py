@@ -406,9 +406,8 @@ class _Measures:
     def _grow(self, n: int) -> None:
         if n > len(self.ends):  # doubling: a stream adds candidates a few at a time
             size = max(n, 2 * len(self.ends), 256)
-            self.ends = np.concatenate([self.ends, np.zeros((size - len(self.ends), 2), dtype=np.uint64)])
-            self.Z = np.concatenate([self.Z, np.zeros((size - len(self.Z), 4, 4))])
-            self.info = np.concatenate([self.info, np.zeros((size - len(self.info), 6, 6))])
+            self.ends, self.Z, self.info = (np.concatenate([a, np.zeros((size - len(a), *a.shape[1:]), a.dtype)])
+                                            for a in (self.ends, self.Z, self.info))
 
 
 class MarginalView(SessionView, Protocol):

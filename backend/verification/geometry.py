@@ -716,7 +716,7 @@ class PathCovariance:
             return h, np.zeros((6, 6))
         edges = [e for e, _ in steps]
         z = self._z
-        for e, (_, node), u in zip(edges, steps, self._u[edges].tolist(), strict=True):
+        for (e, node), u in zip(steps, self._u[edges].tolist(), strict=True):
             h = h.compose(z[e] if u == node else z[e].inverse())
         return h, self._C[edges].sum(axis=0)
 
