@@ -102,7 +102,7 @@ import bisect
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 from typing import Literal, Protocol
 
 import gtsam
@@ -372,9 +372,9 @@ class _Entry:
     timed_out: int = 0  # times it was rejected for want of a consistent set; > 0 while its latest rejection is one
     fitted: bool = False  # judged again after a time-out because it fits the estimate: its set excludes supports
 
-    @cached_property
+    @property
     def Z(self) -> np.ndarray:
-        """The measurement as a 4x4 matrix (cached: a full check stacks every accepted closure's)."""
+        """The measurement as a 4x4 matrix (read once per candidate, by :class:`_Measures`)."""
         return self.candidate.T_from_to.matrix()
 
 
