@@ -14,7 +14,9 @@ Precision and recall are over the closures' statuses at the end of the stream (l
 ``outliers.py``). Both runs (with outliers and the consistency verifier; without outliers and the default
 verifier, ``stream_s_no_verifier``) time ``Session.apply`` on parsed specs, each verifying stream right after a
 plain one (``--repeat N`` alternates N of each and reports medians; ``time_ratio`` is their ratio), and are
-refined once at the end (LM); ATE
+refined once at the end (LM). ``stream_cpu_s``, ``stream_cpu_s_no_verifier`` and ``cpu_ratio`` are the same
+for the process's CPU time: on a shared host, other jobs stretch the wall time of the two streams unevenly, so
+read ``time_ratio`` beside ``cpu_ratio``. ATE
 (SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution
 (then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
 Multi-hypothesis edges (City10000) are benchmarked by ``multi_hypothesis.py``.
@@ -47,14 +49,16 @@ SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500", "w10000")
 _PLAIN_POSES: dict[str, dict[int, gtsam.Pose3]] = {}  # the outlier-free solution, per dataset
 
 
-def _stream(batches, session: Session) -> float:
+def _stream(batches, session: Session) -> tuple[float, float]:
+    """``(wall, cpu)`` seconds of ``Session.apply`` over the stream. The process's CPU time leaves out what a
+    shared host's other jobs take from it: the streams are single-threaded, so alone the two agree."""
     specs = [parse_factors(b.factors) for b in batches]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for s in specs:
         session.apply(s)
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     session.refine()
-    return seconds
+    return seconds, cpu
 
 
 def _poses(session: Session, indices: list[int]) -> dict[int, gtsam.Pose3]:
@@ -95,14 +99,19 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
     reference = _reference(name, graph)
     plain_stream = list(graph_stream(graph))
     batches, info = labelled_stream(graph, policy, outliers, seed)
-    plain_times, times = [], []
+    plain_times, times, plain_cpu, cpu = [], [], [], []
     for _ in range(repeat):  # side by side: each verifying stream right after a plain one (a shared machine)
         plain = Session(name)
-        plain_times.append(_stream(plain_stream, plain))
+        wall, used = _stream(plain_stream, plain)
+        plain_times.append(wall)
+        plain_cpu.append(used)
         _PLAIN_POSES.setdefault(name, _poses(plain, graph.indices))
         session = Session(name, verifier=ConsistencyVerifier(config))
-        times.append(_stream(batches, session))
+        wall, used = _stream(batches, session)
+        times.append(wall)
+        cpu.append(used)
     plain_s, stream_s = float(np.median(plain_times)), float(np.median(times))
+    plain_cpu_s, stream_cpu_s = float(np.median(plain_cpu)), float(np.median(cpu))
     plain_poses = _PLAIN_POSES[name]
     if decisions is not None:
         decisions.parent.mkdir(parents=True, exist_ok=True)
@@ -123,6 +132,8 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "ate_outlier_free_m": _ate(plain_poses, reference),
         "stream_s": round(stream_s, 3), "stream_s_no_verifier": round(plain_s, 3),
         "time_ratio": round(stream_s / plain_s, 3),
+        "stream_cpu_s": round(stream_cpu_s, 3), "stream_cpu_s_no_verifier": round(plain_cpu_s, 3),
+        "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
         "variance_factor": session.verifier.variance_factor,
         "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
         "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),
@@ -131,7 +142,7 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
 
 COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "accepted_true", "accepted_false",
            "precision", "recall", "ate_m", "ate_outlier_free_m", "stream_s", "stream_s_no_verifier", "time_ratio",
-           "retractions", "resolves"]
+           "cpu_ratio", "retractions", "resolves"]
 
 
 def table(rows: list[dict]) -> str:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+import pytest
 
 from backend.io.graphs import Edge, write_g2o
 from tests.benchmarks.helpers import load_benchmark
@@ -54,6 +55,10 @@ def test_decision_log_agrees_with_the_row(tmp_path):
     for label, key in (("true", "accepted_true"), ("false", "accepted_false")):
         assert sum(e["label"] == label and e["final"] == "accepted" for e in last.values()) == row[key]
     assert row["accepted_true"] > 0  # not vacuous: the verifier accepted the square's closures
+    for kind in ("stream_cpu_s", "stream_cpu_s_no_verifier"):  # the process's CPU time of each stream
+        assert 0 < row[kind] <= 4 * row[kind.replace("_cpu", "")] + 0.05, row
+    # the ratio of the unrounded times (rounded to the millisecond in the row)
+    assert row["cpu_ratio"] == pytest.approx(row["stream_cpu_s"] / row["stream_cpu_s_no_verifier"], rel=0.05)
 
     bench.run(str(graph_file), "random", 8, seed=1, decisions=log_file)  # a second row appends
     assert len(log_file.read_text().splitlines()) == 2 * len(log)
