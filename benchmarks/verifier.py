@@ -51,7 +51,8 @@ _PLAIN_POSES: dict[str, dict[int, gtsam.Pose3]] = {}  # the outlier-free solutio
 
 def _stream(batches, session: Session) -> tuple[float, float]:
     """``(wall, cpu)`` seconds of ``Session.apply`` over the stream. The process's CPU time leaves out what a
-    shared host's other jobs take from it: the streams are single-threaded, so alone the two agree."""
+    shared host's other jobs take from it. GTSAM's wheel runs the streams on one thread, so alone the two agree
+    (intel's plain stream: 3.153 s wall, 3.145 s CPU)."""
     specs = [parse_factors(b.factors) for b in batches]
     start, cpu = time.perf_counter(), time.process_time()
     for s in specs:
@@ -99,19 +100,14 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
     reference = _reference(name, graph)
     plain_stream = list(graph_stream(graph))
     batches, info = labelled_stream(graph, policy, outliers, seed)
-    plain_times, times, plain_cpu, cpu = [], [], [], []
+    plain_runs, runs = [], []  # (wall, cpu) seconds of each stream
     for _ in range(repeat):  # side by side: each verifying stream right after a plain one (a shared machine)
         plain = Session(name)
-        wall, used = _stream(plain_stream, plain)
-        plain_times.append(wall)
-        plain_cpu.append(used)
+        plain_runs.append(_stream(plain_stream, plain))
         _PLAIN_POSES.setdefault(name, _poses(plain, graph.indices))
         session = Session(name, verifier=ConsistencyVerifier(config))
-        wall, used = _stream(batches, session)
-        times.append(wall)
-        cpu.append(used)
-    plain_s, stream_s = float(np.median(plain_times)), float(np.median(times))
-    plain_cpu_s, stream_cpu_s = float(np.median(plain_cpu)), float(np.median(cpu))
+        runs.append(_stream(batches, session))
+    (plain_s, plain_cpu_s), (stream_s, stream_cpu_s) = np.median(plain_runs, axis=0), np.median(runs, axis=0)
     plain_poses = _PLAIN_POSES[name]
     if decisions is not None:
         decisions.parent.mkdir(parents=True, exist_ok=True)
@@ -130,10 +126,10 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "recall": accepted_true / info.true_closures if info.true_closures else 1.0,
         "ate_m": _ate(_poses(session, graph.indices), reference),
         "ate_outlier_free_m": _ate(plain_poses, reference),
-        "stream_s": round(stream_s, 3), "stream_s_no_verifier": round(plain_s, 3),
-        "time_ratio": round(stream_s / plain_s, 3),
-        "stream_cpu_s": round(stream_cpu_s, 3), "stream_cpu_s_no_verifier": round(plain_cpu_s, 3),
-        "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
+        "stream_s": round(float(stream_s), 3), "stream_s_no_verifier": round(float(plain_s), 3),
+        "time_ratio": round(float(stream_s / plain_s), 3),
+        "stream_cpu_s": round(float(stream_cpu_s), 3), "stream_cpu_s_no_verifier": round(float(plain_cpu_s), 3),
+        "cpu_ratio": round(float(stream_cpu_s / plain_cpu_s), 3),
         "variance_factor": session.verifier.variance_factor,
         "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
         "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),

@@ -55,7 +55,8 @@ def test_decision_log_agrees_with_the_row(tmp_path):
     for label, key in (("true", "accepted_true"), ("false", "accepted_false")):
         assert sum(e["label"] == label and e["final"] == "accepted" for e in last.values()) == row[key]
     assert row["accepted_true"] > 0  # not vacuous: the verifier accepted the square's closures
-    for kind in ("stream_cpu_s", "stream_cpu_s_no_verifier"):  # the process's CPU time of each stream
+    # the process's CPU time of each stream: about its wall time on one thread (a threaded GTSAM build may use more)
+    for kind in ("stream_cpu_s", "stream_cpu_s_no_verifier"):
         assert 0 < row[kind] <= 4 * row[kind.replace("_cpu", "")] + 0.05, row
     # the ratio of the unrounded times (rounded to the millisecond in the row)
     assert row["cpu_ratio"] == pytest.approx(row["stream_cpu_s"] / row["stream_cpu_s_no_verifier"], rel=0.05)
