@@ -107,7 +107,7 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         _PLAIN_POSES.setdefault(name, _poses(plain, graph.indices))
         session = Session(name, verifier=ConsistencyVerifier(config))
         runs.append(_stream(batches, session))
-    (plain_s, plain_cpu_s), (stream_s, stream_cpu_s) = np.median(plain_runs, axis=0), np.median(runs, axis=0)
+    (plain_s, plain_cpu_s), (stream_s, stream_cpu_s) = (np.median(r, axis=0).tolist() for r in (plain_runs, runs))
     plain_poses = _PLAIN_POSES[name]
     if decisions is not None:
         decisions.parent.mkdir(parents=True, exist_ok=True)
@@ -126,10 +126,10 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "recall": accepted_true / info.true_closures if info.true_closures else 1.0,
         "ate_m": _ate(_poses(session, graph.indices), reference),
         "ate_outlier_free_m": _ate(plain_poses, reference),
-        "stream_s": round(float(stream_s), 3), "stream_s_no_verifier": round(float(plain_s), 3),
-        "time_ratio": round(float(stream_s / plain_s), 3),
-        "stream_cpu_s": round(float(stream_cpu_s), 3), "stream_cpu_s_no_verifier": round(float(plain_cpu_s), 3),
-        "cpu_ratio": round(float(stream_cpu_s / plain_cpu_s), 3),
+        "stream_s": round(stream_s, 3), "stream_s_no_verifier": round(plain_s, 3),
+        "time_ratio": round(stream_s / plain_s, 3),
+        "stream_cpu_s": round(stream_cpu_s, 3), "stream_cpu_s_no_verifier": round(plain_cpu_s, 3),
+        "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
         "variance_factor": session.verifier.variance_factor,
         "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
         "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),
