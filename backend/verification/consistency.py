@@ -55,7 +55,12 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    let true closures into a false group (or false ones into a true group), whose median they then carry.
    A confirmed group is not beyond appeal: a later group that fails against the measurements with it but fits
    without it re-opens it, and the two compete as provisional groups; each member of a re-opened group must then
-   pass the gate itself.
+   pass the gate itself. That later group must first be accepted against an estimate the confirmed group bent:
+   with ``contest_confirmed``, a candidate the estimate refuses but the measurements without the confirmed groups
+   on its lightest path pass waits to compete with them too, and is accepted only in a consistent set with more
+   candidates than the largest of them has live members (never on ``support_share``). A group confirmed on weak
+   gates met only the evidence of its time; a later loop of many closures, each weak against it, outweighs it.
+   Off by default (measurements in its description).
 8. A solve from dead reckoning: retracting closures that bent the map can leave the estimate in another basin of
    the factors that remain, where iSAM2 stays. After retractions (at a full check, or at the review after a group
    is refuted), if the estimate strains some odometry factor beyond the retraction quantile, the verifier asks the
@@ -178,7 +183,9 @@ class ConsistencyConfig(BaseModel):
                               "closures accepted, stream 5.8x -> 3.4x the plain one (first 3,000 poses, seed 2: "
                               "33 -> 7); off by default: manhattan local-group 500 % took 5x the CPU (20 -> 100 s) "
                               "for 59 -> 60 false, garage random-group 100 % 1.8x (23 -> 42 s) and lost recall "
-                              "(0.970 -> 0.942).")
+                              "(0.970 -> 0.942). Measured since (seed 1): w10000 random-group 50 % 80 -> 20 false, "
+                              "stream 6.4x -> 3.8x, ATE 13.3 -> 25.4 m (the 20 are one group 74 m off); garage "
+                              "random-group 100 % 0 -> 20 false, random-group 500 % 0 -> 1 (ATE 11.4 m).")
     recent_batches: int = Field(default=5, ge=0, description="Fit-check accepted closures this recent.")
     full_check_every: int = Field(default=50, ge=1, description="Fit-check all accepted closures this often.")
     max_pending_reviews: int = Field(default=50, ge=1,
@@ -258,6 +265,19 @@ class ConsistencyConfig(BaseModel):
     hypothesis_margin: float = Field(default=9.0, gt=0, description="Of two conflicting provisional groups, the "
                                      "one whose closures fit the measurements worse by this much (median d², a "
                                      "likelihood ratio of e^(margin/2)) is refuted.")
+    contest_confirmed: bool = Field(default=False, description="A candidate the estimate refuses may also wait "
+                                    "to compete with a confirmed group on its lightest path, when it fits the "
+                                    "measurements without it (as with a provisional group); it is accepted only in "
+                                    "a consistent set with more candidates than the group has live members. "
+                                    "Measured (seed 1) on w10000 random-group 50 %: 45 false closures stand instead "
+                                    "of 80 (a false group that turned away about 400 true closures of later "
+                                    "revisits waits, competes and is refuted), recall 0.9956 (0.9925), but ATE "
+                                    "37.5 m (13.3): without it another false group, 74 m off, fits the weak dead "
+                                    "reckoning and stands. Off by default: garage local-group 100 % loses one true "
+                                    "closure (ATE 1.7 mm against 0.30), manhattan local-group 500 % keeps 60 false "
+                                    "(59), local 500 % 11 (12); manhattan's rows move recall by -0.010..+0.006 and "
+                                    "ATE by -0.05..+0.09 m; intel's and sphere2500's rows and the other garage rows "
+                                    "but local 500 % end the same.")
     calibrate: bool = Field(default=True, description="Scale every χ² test by the variance factor σ0² estimated "
                             "from the innovations of accepted closures (stated covariances are often pessimistic).")
     calibration_quantile: float = Field(default=0.9, gt=0, lt=1, description="σ0² matches this quantile of the "
@@ -371,6 +391,7 @@ class _Entry:
     spared: bool = False  # refuted with a group, then judged again (:meth:`ConsistencyVerifier._regate_moved`)
     timed_out: int = 0  # times it was rejected for want of a consistent set; > 0 while its latest rejection is one
     fitted: bool = False  # judged again after a time-out because it fits the estimate: its set excludes supports
+    contested: int = 0  # live members of the largest confirmed group its latest gate contests
 
     @property
     def Z(self) -> np.ndarray:
@@ -458,6 +479,7 @@ class ConsistencyVerifier(Verifier):
         self._measures: _Measures | None = None  # the judged candidates' measurements, stacked: a cache
         self._status_changes = 0
         self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _leaning's
+        self._confirmed_by_edge: tuple[tuple, dict[int, int]] = ((), {})  # (key, by edge): _confirmed_on's
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
@@ -504,7 +526,8 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_through": (-1, {}), "_lean_changes": 0,
+                              "_group_by_edge": ((), {}), "_confirmed_by_edge": ((), {}), "_through": (-1, {}),
+                              "_lean_changes": 0,
                               "_clique_memo": ((), set(), False), "_measures": None})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
@@ -534,9 +557,9 @@ class ConsistencyVerifier(Verifier):
             entry.gated = (self._paths.version, d2, ratio)
             conflict = self._conflict_d2(entry, d2)
             if conflict is not None:
-                entry.gated = (self._paths.version, conflict, max(ratio, self.config.weak_gate_ratio * 2))
+                entry.gated = (self._paths.version, conflict[0], max(ratio, self.config.weak_gate_ratio * 2))
                 self._pending.append(c.index)
-                self._set(entry, Status.PENDING, self._conflict_reason(c, d2, conflict))
+                self._set(entry, Status.PENDING, self._conflict_reason(entry, d2, *conflict))
             elif d2 > gate[0]:
                 unknown = None
                 if math.isinf(ratio) and entry.raw_d2 <= self.gate:  # σ0² could turn it: its gate's power counts
@@ -963,7 +986,7 @@ class ConsistencyVerifier(Verifier):
                     entry.refined = True
                 conflict = self._conflict_d2(entry, d2)
                 if conflict is not None:
-                    d2, ratio = conflict, max(ratio, self.config.weak_gate_ratio * 2)
+                    d2, ratio = conflict[0], max(ratio, self.config.weak_gate_ratio * 2)
                 entry.gated = (self._paths.version, d2, ratio)
             _, d2, ratio = entry.gated
             if d2 > self._gate_of(ratio)[0]:
@@ -1001,10 +1024,14 @@ class ConsistencyVerifier(Verifier):
                 if beaten:
                     power = f"{power}, inconsistent with {beaten} closure(s) that won over it"
                 why = f"{self._d2_text(d2)} ≤ {self._gate_of(ratio)[0]:.1f}, {power}"
+                # a candidate contesting a confirmed group needs more candidates in its set than the group has members
                 joins = index in clique and len(clique) >= self.config.min_support and (
-                    not entry.fitted or candidates >= self.config.min_support)
-                agreeing = None if strong or joins or entry.fitted else self._agreeing(index, clique)
+                    not entry.fitted or candidates >= self.config.min_support) and candidates > entry.contested
+                agreeing = None if strong or joins or entry.fitted or entry.contested else self._agreeing(index, clique)
                 among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
+                wanted = f"{self.config.min_support}" + (f" with more than {entry.contested} candidates (the live "
+                                                         "members of the confirmed group it contests)"
+                                                         if entry.contested else "")
                 if not beaten and (strong or joins or agreeing):
                     if not strong:
                         entry.group = self._group_of({index, *agreeing} if agreeing else clique)
@@ -1016,13 +1043,13 @@ class ConsistencyVerifier(Verifier):
                     entry.timed_out, entry.rejected_r2 = abs(entry.timed_out) + 1, None
                     changes.append(self._set(entry, Status.REJECTED,
                                              f"{_who(entry.candidate)}: {why}; no consistent set of "
-                                             f"{self.config.min_support} after {entry.reviews} reviews (largest "
+                                             f"{wanted} after {entry.reviews} reviews (largest "
                                              f"{len(clique)}{' without it' if index not in clique else ''}{among})"))
                 else:
                     still.append(index)
                     changes.append(self._set(entry, Status.PENDING,
                                              f"{_who(entry.candidate)}: {why}; waiting for a consistent set of "
-                                             f"{self.config.min_support} (largest now {len(clique)}{among})"))
+                                             f"{wanted} (largest now {len(clique)}{among})"))
         self._pending = still
         return [c for c in changes if c is not None]
 
@@ -1141,25 +1168,52 @@ class ConsistencyVerifier(Verifier):
         """The graph edges of the accepted closures among ``indices``."""
         return [e.edge for e in self._live(indices) if e.edge is not None]
 
-    def _conflict_d2(self, entry: _Entry, d2: float) -> float | None:
-        """For a candidate the estimate refuses while provisional groups stand: its d² against the measurements
-        without them, if that passes (the candidate contradicts a group, not the evidence); else None."""
-        if d2 <= self.strict_gate or not self._groups:
+    def _conflict_d2(self, entry: _Entry, d2: float) -> tuple[float, bool] | None:
+        """For a candidate the estimate refuses while provisional groups stand: ``(d², confirmed)``, its d² against
+        the measurements without them if that passes (the candidate contradicts a group, not the evidence); else
+        None. With ``contest_confirmed``, also without the confirmed groups on its lightest path (``confirmed``
+        True; ``entry.contested`` is then the largest one's live members, which its set must outnumber)."""
+        entry.contested = 0
+        contest = self.config.contest_confirmed and bool(self._confirmed)
+        if d2 <= self.strict_gate or not (self._groups or contest):
             return None
         c = entry.candidate
         chain = self._paths.chain_measured(c.key_from, c.key_to)
         if chain is not None and self._measured_d2(entry, *chain) > self.strict_gate:
             return None  # it contradicts the odometry itself (the O(1) test refuses most false candidates)
         prov = self._provisional_edges()
-        if not set(prov).intersection(self._paths.path_edges(c.key_from, c.key_to)):
+        path = self._paths.path_edges(c.key_from, c.key_to)
+        confirmed, groups = self._confirmed_on(path) if contest else ([], set())
+        if confirmed:
+            alone = self._cycle_d2(entry, prov + confirmed)
+            if alone is not None and alone <= self.strict_gate:  # its set must outnumber them (_judge_pending)
+                entry.contested = max(len(self._live(self._confirmed[g][1])) for g in groups)
+                return alone, True
+        if not set(prov).intersection(path):
             return None  # its poses are not linked through a group: no group is what it contradicts
         alone = self._cycle_d2(entry, prov)
-        return alone if alone is not None and alone <= self.strict_gate else None
+        return (alone, False) if alone is not None and alone <= self.strict_gate else None
 
-    def _conflict_reason(self, c: Candidate, d2: float, alone: float) -> str:
+    def _confirmed_on(self, path: list[int]) -> tuple[list[int], set[int]]:
+        """The graph edges (members' and dependents') of the confirmed groups with an edge on ``path``, and those
+        groups. A path runs over active edges only, so the map need not follow the statuses: it is rebuilt when a
+        group is confirmed, re-opened or loses a member (rebuilt on every status change, it cost hours on w10000)."""
+        key = tuple((g, len(m), len(d)) for g, (_, m, d) in self._confirmed.items())
+        if self._confirmed_by_edge[0] != key:
+            self._confirmed_by_edge = (key, {e.edge: g for g, (_, members, dependents) in self._confirmed.items()
+                                             for e in (self._entries[i] for i in members + dependents)
+                                             if e.edge is not None})
+        by_edge = self._confirmed_by_edge[1]
+        found = {by_edge[e] for e in path if e in by_edge}
+        return [e for e, g in by_edge.items() if g in found], found
+
+    def _conflict_reason(self, entry: _Entry, d2: float, alone: float, confirmed: bool) -> str:
+        c = entry.candidate
+        groups = "group(s), confirmed ones included," if confirmed else "provisional group(s)"
+        more = f" with more than {entry.contested} candidates" if confirmed else ""
         return (f"{_who(c)}: d²/σ0²={d2:.1f} > {self.strict_gate:.1f} against the estimate but {alone:.1f} against the "
-                "measurements without the provisional group(s) it contradicts; waiting for a consistent set of "
-                f"{self.config.min_support} to compete with them")
+                f"measurements without the {groups} it contradicts; waiting for a consistent set of "
+                f"{self.config.min_support}{more} to compete with them")
 
     def _check_groups(self, full: bool) -> list[Decision]:
         """Judge the provisional groups (closures accepted on mutual support behind a weak gate) against the

@@ -1253,6 +1253,55 @@ def test_a_confirmed_group_is_reopened_and_refuted_when_a_later_group_fits_only_
     assert reopened and all(i.startswith("false-g40-") and status[i] == "retracted" for i in reopened)
 
 
+def _late_loop_against_a_confirmed_false_group(contest: bool, late: range = range(50, 65)) -> Session:
+    """Three laps of the square walk with odometry alone; a false group (5..9 -> 45..49, 1.4 m aside) fits the
+    weak dead reckoning of a lap: 3 members in a consistent set at d² 24-26 ≤ 27.9, then 2 dependents on strong
+    gates through them. It is confirmed at the full check of review 100. At pose 105 a front-end reports the true
+    closures ``j - 40 -> j`` for ``late`` (by default 10..24 -> 50..64) late: their lightest path runs through the
+    group, so the estimate it bent refuses most of them (d² 30-179)."""
+    g = _graph(155)
+    odometry = PoseGraph("square", planar=False, edges=[e for e in g.edges if e.j == e.i + 1], initial=g.initial,
+                         has_vertices=True)
+    truth = _truth(155)
+    D = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 1.4, 0]))
+    extra = {j: [_closure(j - 40, j, truth[j - 40].inverse().compose(D).compose(truth[j]), f"false-g0-{j}")]
+             for j in range(45, 50)}
+    extra[105] = [_closure(j - 40, j, truth[j - 40].between(truth[j]), f"true-late-{j}") for j in late]
+    # calibrate=False: five closures would not calibrate σ0², and a group is confirmed only once it is
+    config = ConsistencyConfig(contest_confirmed=contest, confirm_after=5, calibrate=False)
+    return _run(_with_extra(odometry, extra), ConsistencyVerifier(config))
+
+
+def test_a_confirmed_false_group_is_refuted_by_a_larger_later_loop_that_fits_only_without_it():
+    """With ``contest_confirmed`` the late closures the estimate refuses wait to compete with the confirmed group
+    (they fit the measurements without it, d² 2-3); 10 of them form a consistent set, more than the group's 3
+    members, and are accepted; the group is then refuted by the measurements without it and all 15 stand. Without
+    the rule the group stands and 7 of the 15 are rejected (measured)."""
+    session = _late_loop_against_a_confirmed_false_group(contest=True)
+    status = _status(session)
+    contests = {d.id for d in session.decisions if "confirmed ones included" in d.reason}
+    assert contests and all(k.startswith("true-late-") for k in contests)
+    assert not [k for k, v in status.items() if k.startswith("false-") and v == "accepted"]
+    assert [v for k, v in status.items() if k.startswith("true-late-")] == ["accepted"] * 15
+    without = _status(_late_loop_against_a_confirmed_false_group(contest=False))
+    assert [v for k, v in without.items() if k.startswith("false-")] == ["accepted"] * 5
+    assert sum(v != "accepted" for k, v in without.items() if k.startswith("true-late-")) >= 5
+
+
+def test_a_contest_with_a_confirmed_group_needs_more_candidates_than_the_group_has_members():
+    """The same late loop with 3 closures (10..12 -> 50..52): they wait to compete with the group and form a
+    consistent set of ``min_support``, but 3 do not outnumber its 3 members, so they time out and the group stands.
+    With 4 (measured) they are accepted and the group is refuted."""
+    session = _late_loop_against_a_confirmed_false_group(contest=True, late=range(50, 53))
+    status = _status(session)
+    assert any("confirmed ones included" in d.reason for d in session.decisions)
+    assert [v for k, v in status.items() if k.startswith("false-")] == ["accepted"] * 5
+    late = [d for d in session.decisions if d.id.startswith("true-late-") and d.status == "rejected"]
+    assert {d.id for d in late} == {f"true-late-{j}" for j in range(50, 53)}
+    assert all("with more than 3 candidates (the live members of the confirmed group" in d.reason for d in late)
+    assert not [k for k, v in status.items() if k.startswith("true-late-") and v == "accepted"]
+
+
 def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared_datasets):
     """garage (shared parking-garage.g2o), local 100 %, first 700 poses: false groups refuted at pose 591
     leave the estimate bent where iSAM2 and a solve from it stay (without the new solve, graph error 3.63 at pose
