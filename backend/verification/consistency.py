@@ -276,8 +276,12 @@ class ConsistencyConfig(BaseModel):
                                     "reckoning and stands. Off by default: garage local-group 100 % loses one true "
                                     "closure (ATE 1.7 mm against 0.30), manhattan local-group 500 % keeps 60 false "
                                     "(59), local 500 % 11 (12); manhattan's rows move recall by -0.010..+0.006 and "
-                                    "ATE by -0.05..+0.09 m; intel's and sphere2500's rows and the other garage rows "
-                                    "but local 500 % end the same.")
+                                    "ATE by -0.05..+0.09 m; intel's rows and the other garage rows but local 500 % "
+                                    "end the same, sphere2500's within 0.2 mm of ATE. It costs time where false "
+                                    "candidates are many: sphere2500 random 500 % streamed in 15.0x the plain time "
+                                    "(1.7x without), random 100 % 3.9x (1.5x), random-group 500 % 4.6x (1.5x): each "
+                                    "contest waits up to ``max_pending_reviews`` and is re-gated without the large "
+                                    "confirmed groups on its path (a masked path search).")
     calibrate: bool = Field(default=True, description="Scale every χ² test by the variance factor σ0² estimated "
                             "from the innovations of accepted closures (stated covariances are often pessimistic).")
     calibration_quantile: float = Field(default=0.9, gt=0, lt=1, description="σ0² matches this quantile of the "
