@@ -483,7 +483,8 @@ class ConsistencyVerifier(Verifier):
         self._measures: _Measures | None = None  # the judged candidates' measurements, stacked: a cache
         self._status_changes = 0
         self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _leaning's
-        self._confirmed_by_edge: tuple[tuple, dict[int, int]] = ((), {})  # (key, by edge): _confirmed_on's
+        self._confirmed_by_edge: tuple[int, dict[int, int]] = (-1, {})  # (changes, by edge): _confirmed_edges's
+        self._confirmed_changes = 0  # changes to the confirmed groups' membership
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
@@ -524,13 +525,14 @@ class ConsistencyVerifier(Verifier):
 
     def restore_state(self, state: object) -> None:
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
-                              "_confirmed": {}, "_indirect": {}, "_reopened": set(), "_retractions": 0, "_strain_at": 0,
+                              "_confirmed": {}, "_confirmed_changes": 0, "_indirect": {}, "_reopened": set(),
+                              "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
                               "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(),
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_confirmed_by_edge": ((), {}), "_through": (-1, {}),
+                              "_group_by_edge": ((), {}), "_confirmed_by_edge": (-1, {}), "_through": (-1, {}),
                               "_lean_changes": 0,
                               "_clique_memo": ((), set(), False), "_measures": None})
         self._failed_first = sum(self._first_gates)
@@ -956,6 +958,7 @@ class ConsistencyVerifier(Verifier):
                 for _, members, _ in self._confirmed.values():  # a stray of a confirmed group leaves it
                     if e.candidate.index in members:
                         members.remove(e.candidate.index)
+                        self._confirmed_changes += 1
             elif r2 > self.gate or r2 * self.variance_factor * self.config.moved_factor > e.rejected_r2:
                 continue
             e.rejected_r2 = None  # measured again if its fresh gate rejects it
@@ -1200,16 +1203,20 @@ class ConsistencyVerifier(Verifier):
 
     def _confirmed_on(self, path: list[int]) -> tuple[list[int], set[int]]:
         """The graph edges (members' and dependents') of the confirmed groups with an edge on ``path``, and those
-        groups. A path runs over active edges only, so the map need not follow the statuses: it is rebuilt when a
-        group is confirmed, re-opened or loses a member (rebuilt on every status change, it cost hours on w10000)."""
-        key = tuple((g, len(m), len(d)) for g, (_, m, d) in self._confirmed.items())
-        if self._confirmed_by_edge[0] != key:
-            self._confirmed_by_edge = (key, {e.edge: g for g, (_, members, dependents) in self._confirmed.items()
-                                             for e in (self._entries[i] for i in members + dependents)
-                                             if e.edge is not None})
-        by_edge = self._confirmed_by_edge[1]
+        groups."""
+        by_edge = self._confirmed_edges()
         found = {by_edge[e] for e in path if e in by_edge}
         return [e for e, g in by_edge.items() if g in found], found
+
+    def _confirmed_edges(self) -> dict[int, int]:
+        """Confirmed group by graph edge, over its members and dependents. An entry keeps its edge once linked and
+        a path runs over active edges only, so the map need not follow the statuses: it is rebuilt when a group is
+        confirmed, re-opened, refuted or loses a member (rebuilt on every status change, it cost hours on w10000)."""
+        if self._confirmed_by_edge[0] != self._confirmed_changes:
+            by_edge = {e.edge: g for g, (_, members, dependents) in self._confirmed.items()
+                       for e in (self._entries[i] for i in members + dependents) if e.edge is not None}
+            self._confirmed_by_edge = (self._confirmed_changes, by_edge)
+        return self._confirmed_by_edge[1]
 
     def _conflict_reason(self, entry: _Entry, d2: float, alone: float, confirmed: bool) -> str:
         c = entry.candidate
@@ -1282,6 +1289,7 @@ class ConsistencyVerifier(Verifier):
                 # what leaned on it only through its dependents is hidden with it when it is judged again
                 dependents = dependents + [e.candidate.index for e in self._live(self._indirect.pop(group, []))]
                 self._confirmed[group] = (since, members, dependents)
+                self._confirmed_changes += 1
                 if not self.settled:
                     self._early[group] = (since, members, dependents)
         return changes
@@ -1295,8 +1303,7 @@ class ConsistencyVerifier(Verifier):
         The groups found are re-opened, to compete with it as provisional groups do."""
         if not self._confirmed:
             return []
-        by_edge = {e: g for g, (_, members, dependents) in self._confirmed.items()
-                   for e in self._live_edges(members + dependents)}
+        by_edge = self._confirmed_edges()
         live = self._live(self._groups[group][1])
         found = sorted({by_edge[e] for entry in _spread(live, self.config.group_sample)
                         for e in self._paths.path_edges(entry.candidate.key_from, entry.candidate.key_to, hidden)
@@ -1311,6 +1318,7 @@ class ConsistencyVerifier(Verifier):
         """Confirmed groups made provisional again (their closures stay accepted until judged)."""
         for group in groups:
             since, members, dependents = self._confirmed.pop(group)
+            self._confirmed_changes += 1
             self._early.pop(group, None)
             live = [e.candidate.index for e in self._live(members)]
             leaning = [e.candidate.index for e in self._live(dependents)]
@@ -1480,6 +1488,7 @@ class ConsistencyVerifier(Verifier):
             d2 = self._group_d2(self._live(members), hidden)
             if d2 is not None and d2 > self.strict_gate:
                 self._confirmed.pop(group, None)
+                self._confirmed_changes += 1
                 why = (f"refuted once σ0² settled ({self.variance_factor:.3g}, on {len(self._units)} closures): "
                        f"median d²/σ0²={d2:.1f} > {self.strict_gate:.1f} against the measurements without the groups "
                        "confirmed before")
