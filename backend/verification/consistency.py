@@ -485,7 +485,8 @@ class ConsistencyVerifier(Verifier):
         self._measures: _Measures | None = None  # the judged candidates' measurements, stacked: a cache
         self._status_changes = 0
         self._group_by_edge: tuple[tuple, dict[int | None, int]] = ((), {})  # (key, by edge): _leaning's
-        self._confirmed_by_edge: tuple[int, dict[int, int]] = (-1, {})  # (changes, by edge): _confirmed_edges's
+        # (changes, group by edge, edges by group): _confirmed_edges's
+        self._confirmed_by_edge: tuple[int, dict[int, int], dict[int, list[int]]] = (-1, {}, {})
         self._confirmed_changes = 0  # changes to the confirmed groups' membership
         self._cursor = 0
         self._accepted: list[int] = []  # candidate indices in order of acceptance
@@ -534,7 +535,7 @@ class ConsistencyVerifier(Verifier):
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
                               "_retract_p": self._strict[1], "_collapsed": False,
                               **state,
-                              "_group_by_edge": ((), {}), "_confirmed_by_edge": (-1, {}), "_through": (-1, {}),
+                              "_group_by_edge": ((), {}), "_confirmed_by_edge": (-1, {}, {}), "_through": (-1, {}),
                               "_lean_changes": 0,
                               "_clique_memo": ((), set(), False), "_measures": None})
         self._failed_first = sum(self._first_gates)
@@ -1208,7 +1209,8 @@ class ConsistencyVerifier(Verifier):
         groups."""
         by_edge = self._confirmed_edges()
         found = {by_edge[e] for e in path if e in by_edge}
-        return [e for e, g in by_edge.items() if g in found], found
+        edges = self._confirmed_by_edge[2]
+        return [e for g in found for e in edges[g]], found
 
     def _confirmed_edges(self) -> dict[int, int]:
         """Confirmed group by graph edge, over its members and dependents. An entry keeps its edge once linked and
@@ -1217,7 +1219,10 @@ class ConsistencyVerifier(Verifier):
         if self._confirmed_by_edge[0] != self._confirmed_changes:
             by_edge = {e.edge: g for g, (_, members, dependents) in self._confirmed.items()
                        for e in (self._entries[i] for i in members + dependents) if e.edge is not None}
-            self._confirmed_by_edge = (self._confirmed_changes, by_edge)
+            edges: dict[int, list[int]] = {}  # an edge in two groups counts for the last, as in by_edge
+            for e, g in by_edge.items():
+                edges.setdefault(g, []).append(e)
+            self._confirmed_by_edge = (self._confirmed_changes, by_edge, edges)
         return self._confirmed_by_edge[1]
 
     def _conflict_reason(self, entry: _Entry, d2: float, alone: float, confirmed: bool) -> str:
