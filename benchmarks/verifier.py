@@ -131,9 +131,19 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "stream_cpu_s": round(stream_cpu_s, 3), "stream_cpu_s_no_verifier": round(plain_cpu_s, 3),
         "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
         "variance_factor": session.verifier.variance_factor,
-        "retractions": sum(1 for d in session.decisions if d.status == "retracted"),
+        "retractions": _retractions(session.decisions),
         "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),
     }
+
+
+def _retractions(decisions) -> int:
+    """Closures taken out of the graph: decisions into ``retracted`` (a retracted closure's new reason is not one)."""
+    status: dict[str, str] = {}
+    count = 0
+    for d in decisions:
+        count += d.status == "retracted" and status.get(d.id) != "retracted"
+        status[d.id] = d.status
+    return count
 
 
 COLUMNS = ["dataset", "policy", "outliers", "true_closures", "false_closures", "accepted_true", "accepted_false",

@@ -47,9 +47,11 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
    closures, :meth:`PathCovariance.measured`), because a false group bends the estimate until it fits: a group
    that fails, or that fits worse by ``hypothesis_margin`` than one it conflicts with, is retracted for good,
-   and what leaned on it or was rejected while it stood is judged again. A candidate the estimate refuses only
-   because of a group waits to compete with it. Groups that stand ``confirm_after`` reviews once σ0² is known
-   are confirmed; those confirmed before σ0² settled (``settled_min_samples``) are judged once more when it has.
+   with the members the fit check had retracted (re-admitted, they would be judged against the bend of their
+   group-mates), and what leaned on it or was rejected while it stood is judged again. A candidate the estimate
+   refuses only because of a group waits to compete with it. Groups that stand ``confirm_after`` reviews once σ0²
+   is known are confirmed; those confirmed before σ0² settled (``settled_min_samples``) are judged once more when
+   it has.
    A group is judged by its median, but at either judgement each member must also fit on its own (d² within the
    retraction quantile): a group grows by cliques that share a member, and the uncalibrated pairwise test can
    let true closures into a false group (or false ones into a true group), whose median they then carry.
@@ -931,7 +933,8 @@ class ConsistencyVerifier(Verifier):
           two poses; where it was off and later closures corrected it, nothing else reconsiders them. Measured on
           garage local 100 % (seed 1): 23 true closures were rejected at d²/σ0² 29-30,238 and fitted the final
           estimate that lacked them (ATE 5.1 mm, the outlier-free 0.3);
-        - refuted with their group, once (``spared``), within the quantile of ``spare_probability``. A group grows
+        - refuted with their group, once (``spared``), within the quantile of ``spare_probability``, from the full
+          check after the review that refuted them (the estimate of that review is the one they bent). A group grows
           by cliques that share a member, so true closures can sit in a false group and fall with it: measured on
           garage random-group 100 %, 82 true closures refuted with groups fitted the final estimate that lacked
           them (recall 0.982, ATE 10.4 mm);
@@ -946,7 +949,9 @@ class ConsistencyVerifier(Verifier):
         pending = set(self._pending)
         entries = [e for e in self._entries.values() if e.candidate.index not in pending and (
             (e.status is Status.REJECTED and e.rejected_r2 is not None and not e.refuted) or (
-                e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)) or (
+                # not in the review that refuted them: its estimate is still the one they bent
+                e.refuted and not e.spared and e.status in (Status.REJECTED, Status.RETRACTED)
+                and e.batch != self._reviews) or (
                 e.status is Status.REJECTED and 0 < e.timed_out <= self.config.timeout_regates))]
         again = []
         for e, r2 in zip(entries, self._residuals2(entries), strict=True):
@@ -1174,6 +1179,10 @@ class ConsistencyVerifier(Verifier):
         """The accepted closures among ``indices``."""
         return [e for e in (self._entries[i] for i in indices) if e.status is Status.ACCEPTED]
 
+    def _fitted_out(self, indices: list[int]) -> list[_Entry]:
+        """The closures among ``indices`` the fit check retracted and nothing refuted yet."""
+        return [e for e in (self._entries[i] for i in indices) if e.status is Status.RETRACTED and not e.refuted]
+
     def _live_edges(self, indices: list[int]) -> list[int]:
         """The graph edges of the accepted closures among ``indices``."""
         return [e.edge for e in self._live(indices) if e.edge is not None]
@@ -1374,12 +1383,21 @@ class ConsistencyVerifier(Verifier):
 
     def _refute(self, since: int, members: list[int], dependents: list[int], why: str | dict[int, str],
                 final: bool = False) -> list[Decision]:
-        """Retract a group (or, with a reason per member, those members) for good; what leaned on it, or was
+        """Retract a group (or, with a reason per member, those members) for good, with the members the fit check
+        had retracted: a false group's members fit the estimate its other members bent, and :meth:`_readmit` took
+        them back at the full check that refuted the rest (measured on w10000 random-group 100 % with
+        ``contest_confirmed``, seed 1: 10 members of a false group, residual² 3-20). What leaned on it, or was
         rejected while it stood, is judged again. Unless ``final``, a member that fits the estimate without it
-        later is judged once more (:meth:`_regate_moved`)."""
+        later, from the next full check, is judged once more (:meth:`_regate_moved`)."""
         changes: list[Decision] = []
         live = self._live(members)
         self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them
+        for e in self._fitted_out(members):  # its claim falls with the group: not re-admitted against their bend
+            e.refuted, e.batch = True, self._reviews
+            e.spared = e.spared or final
+            text = why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
+            e.reason = f"{_who(e.candidate)}: retracted by the fit check, then {text}"
+            changes.append(Decision(e.candidate, Status.RETRACTED, e.reason))
         for e in live:
             e.refuted = True
             e.spared = e.spared or final

@@ -1302,6 +1302,55 @@ def test_a_contest_with_a_confirmed_group_needs_more_candidates_than_the_group_h
     assert not [k for k, v in status.items() if k.startswith("true-late-") and v == "accepted"]
 
 
+def _group_refuted_after_the_fit_check_took_a_member(monkeypatch, old: bool) -> Session:
+    """Two laps of the square walk with odometry alone and a false group (5..9 -> 45..49, 1.4 m aside) that fits
+    the weak dead reckoning: provisional (never confirmed, ``confirm_after`` 1,000). The fit check is made to
+    retract the member 5->45 at review 51, and the group is made to fail its test at the full check of review 100;
+    the other members still hold their bend there. ``old``: a refuted group's members the fit check had retracted
+    are not refuted with it (the rule before)."""
+    def fit_gate(self, entry):
+        return -1.0 if self._reviews == 51 and entry.candidate.spec.id == "false-g0-45" else real_gate(self, entry)
+
+    def group_d2(self, live, hidden):
+        return 1e6 if self._reviews == 100 else real_d2(self, live, hidden)
+
+    real_gate, real_d2 = ConsistencyVerifier._fit_gate, ConsistencyVerifier._group_d2
+    monkeypatch.setattr(ConsistencyVerifier, "_fit_gate", fit_gate)
+    monkeypatch.setattr(ConsistencyVerifier, "_group_d2", group_d2)
+    if old:
+        monkeypatch.setattr(ConsistencyVerifier, "_fitted_out", lambda self, indices: [])
+    g = _graph(110)
+    odometry = PoseGraph("square", planar=False, edges=[e for e in g.edges if e.j == e.i + 1], initial=g.initial,
+                         has_vertices=True)
+    truth = _truth(110)
+    D = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 1.4, 0]))
+    extra = {j: [_closure(j - 40, j, truth[j - 40].inverse().compose(D).compose(truth[j]), f"false-g0-{j}")]
+             for j in range(45, 50)}
+    config = ConsistencyConfig(confirm_after=1000, calibrate=False)
+    return _run(_with_extra(odometry, extra)[:102], ConsistencyVerifier(config))
+
+
+def test_members_the_fit_check_retracted_are_refuted_with_their_group(monkeypatch):
+    """A refuted group's claim falls for all its members: the one the fit check took out earlier is not re-admitted
+    at the full check that refutes the group, against the estimate its group-mates bent (it fits there: residual²
+    5.7, and it stands to the end under the rule before). Nor are the group's live members judged again as new
+    candidates in that review: against the same estimate they were accepted again at the next review (measured).
+    On odometry alone the bend costs nothing, so the two closures that leaned on the group stand either way.
+    Measured on w10000 random-group 100 % with ``contest_confirmed`` (seed 1): 10 members of a false group the
+    fit check had retracted were re-admitted at the full check that refuted its other 4 (residual² 3-20)."""
+    session = _group_refuted_after_the_fit_check_took_a_member(monkeypatch, old=False)
+    member = [d for d in session.decisions if d.id == "false-g0-45"]
+    assert [d.status for d in member][-2:] == ["retracted", "retracted"]
+    assert "retracted by the fit check, then its group of 2 is refuted" in member[-1].reason
+    assert not [d for d in member if "re-admitted" in d.reason]
+    status = _status(session)
+    assert [status[f"false-g0-{j}"] for j in (45, 46, 47)] == ["retracted"] * 3
+    assert not [d for d in session.decisions if d.id in ("false-g0-46", "false-g0-47") and d.batch > 100]
+    monkeypatch.undo()
+    before = _group_refuted_after_the_fit_check_took_a_member(monkeypatch, old=True)
+    assert [d for d in before.decisions if d.id == "false-g0-45" and "re-admitted: fits the estimate again" in d.reason]
+
+
 def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared_datasets):
     """garage (shared parking-garage.g2o), local 100 %, first 700 poses: false groups refuted at pose 591
     leave the estimate bent where iSAM2 and a solve from it stay (without the new solve, graph error 3.63 at pose
