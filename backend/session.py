@@ -66,13 +66,24 @@ RESOLVE_GAIN = 0.5
 
 
 def _dead_reckoning(records: Sequence[FactorRecord], values: gtsam.Values) -> gtsam.Values:
-    """``values`` with each pose an odometry (between) factor reaches set to its predecessor composed with the
-    factor's measurement, in the records' order: each chain starts at its first pose's value."""
+    """``values`` with each pose an odometry (between) factor reaches set from the pose it is reached from, in the
+    records' order: each chain starts at its first pose's value. A factor may point either way: w10000's odometry
+    runs from the newer pose to the older (``r/1 -> r/0``), and setting its ``to`` end from its ``from`` end left
+    every pose at the estimate's value of its successor. A pose is reached by a between factor or a prior; a
+    between factor whose two poses were both reached (a loop) sets neither."""
     out = gtsam.Values(values)
+    reached: set[int] = set()
     for record in records:
         if isinstance(record.spec, BetweenFactor):
             key_u, key_v = record.gtsam_factor.keys()
-            out.update(key_v, out.atPose3(key_u).compose(record.gtsam_factor.measured()))
+            T_u_v = record.gtsam_factor.measured()
+            if key_v in reached and key_u not in reached:
+                out.update(key_u, out.atPose3(key_v).compose(T_u_v.inverse()))
+            elif key_v not in reached:
+                out.update(key_v, out.atPose3(key_u).compose(T_u_v))
+            reached.update((key_u, key_v))
+        elif isinstance(record.spec, PriorFactor):
+            reached.update(record.gtsam_factor.keys())
     return out
 
 

@@ -800,6 +800,27 @@ def test_a_verifier_asking_for_a_new_solve_gets_one_after_its_review(monkeypatch
     assert asked == [("scripted: the estimate strains its odometry", "retracted")]  # after the retraction
 
 
+def test_dead_reckoning_follows_odometry_sent_from_the_newer_pose_to_the_older():
+    """w10000's g2o file (and so its stream) states each odometry factor as ``r/i+1 -> r/i``: dead reckoning must
+    set ``r/i+1`` from ``r/i``, not ``r/i`` from the estimate of ``r/i+1``."""
+    from backend.session import _dead_reckoning
+
+    steps = odometry(2, 6)
+    s = Session()
+    s.apply([prior("a/0", START)])
+    for i, T in enumerate(steps, start=1):
+        s.apply([between(f"a/{i}", f"a/{i - 1}", T.inverse())])
+    truth = chain(START, steps)
+    bent = gtsam.Values(s.estimate())
+    for k in bent.keys():
+        bent.update(k, bent.atPose3(k).compose(gtsam.Pose3(gtsam.Rot3.Ry(0.4), np.array([-1.0, 0.5, 2.0]))))
+    out = _dead_reckoning(s._active_records(), bent)
+    first = s.codec.pose(PoseKey.parse("a/0"))
+    assert out.atPose3(first).equals(bent.atPose3(first), 1e-12)
+    for i in range(1, 7):
+        expected = bent.atPose3(first).compose(truth[0].between(truth[i]))
+        assert out.atPose3(s.codec.pose(PoseKey.parse(f"a/{i}"))).equals(expected, 1e-9)
+
 def test_a_solve_from_dead_reckoning_is_kept_only_where_it_lowers_the_error():
     reference, _ = odometry_session(8)
     # iSAM2 never relinearises here: seeded at bent values it stays there (as a basin a retraction left)
