@@ -285,7 +285,11 @@ class ConsistencyConfig(BaseModel):
                                     "candidates are many: sphere2500 random 500 % streamed in 15.0x the plain time "
                                     "(1.7x without), random 100 % 3.9x (1.5x), random-group 500 % 4.6x (1.5x): each "
                                     "contest waits up to ``max_pending_reviews`` and is re-gated without the large "
-                                    "confirmed groups on its path (a masked path search).")
+                                    "confirmed groups on its path (a masked path search). Much of the random-group "
+                                    "100 % collapse was members the fit check had retracted, re-admitted at the full "
+                                    "check that refuted their group: since those fall with their group, that row "
+                                    "reads 118 false (59 with the defaults), recall 0.995 (0.9957), ATE 17.7 m "
+                                    "(16.8).")
     calibrate: bool = Field(default=True, description="Scale every χ² test by the variance factor σ0² estimated "
                             "from the innovations of accepted closures (stated covariances are often pessimistic).")
     calibration_quantile: float = Field(default=0.9, gt=0, lt=1, description="σ0² matches this quantile of the "
@@ -1386,7 +1390,10 @@ class ConsistencyVerifier(Verifier):
         """Retract a group (or, with a reason per member, those members) for good, with the members the fit check
         had retracted: a false group's members fit the estimate its other members bent, and :meth:`_readmit` took
         them back at the full check that refuted the rest (measured on w10000 random-group 100 % with
-        ``contest_confirmed``, seed 1: 10 members of a false group, residual² 3-20). What leaned on it, or was
+        ``contest_confirmed``, seed 1: 10 members of a false group, residual² 3-20). With the defaults there, 59
+        false closures stand against 85 without the rule (two false groups of 20 stay out, 12 and 5 of two others
+        come in late), recall 0.9957 (0.9964), ATE 16.8 m (12.4); random-group 50 % ends the same. What leaned on
+        it, or was
         rejected while it stood, is judged again. Unless ``final``, a member that fits the estimate without it
         later, from the next full check, is judged once more (:meth:`_regate_moved`)."""
         changes: list[Decision] = []
