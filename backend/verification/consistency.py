@@ -1393,9 +1393,8 @@ class ConsistencyVerifier(Verifier):
         ``contest_confirmed``, seed 1: 10 members of a false group, residual² 3-20). With the defaults there, 59
         false closures stand against 85 without the rule (two false groups of 20 stay out, 12 and 5 of two others
         come in late), recall 0.9957 (0.9964), ATE 16.8 m (12.4); random-group 50 % ends the same. What leaned on
-        it, or was
-        rejected while it stood, is judged again. Unless ``final``, a member that fits the estimate without it
-        later, from the next full check, is judged once more (:meth:`_regate_moved`)."""
+        it, or was rejected while it stood, is judged again. Unless ``final``, a member that fits the estimate
+        without it later, from the next full check, is judged once more (:meth:`_regate_moved`)."""
         changes: list[Decision] = []
         live = self._live(members)
         self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them

@@ -1253,19 +1253,26 @@ def test_a_confirmed_group_is_reopened_and_refuted_when_a_later_group_fits_only_
     assert reopened and all(i.startswith("false-g40-") and status[i] == "retracted" for i in reopened)
 
 
+def _odometry_laps_with_a_false_group(n: int) -> tuple[PoseGraph, list[gtsam.Pose3], dict[int, list[dict]]]:
+    """``n`` poses of the square walk with odometry alone, and a false group (5..9 -> 45..49, 1.4 m aside, ids
+    ``false-g0-45..49``) that fits the weak dead reckoning of a lap: ``(graph, truth, {pose: [closure]})``."""
+    g = _graph(n)
+    odometry = PoseGraph("square", planar=False, edges=[e for e in g.edges if e.j == e.i + 1], initial=g.initial,
+                         has_vertices=True)
+    truth = _truth(n)
+    D = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 1.4, 0]))
+    extra = {j: [_closure(j - 40, j, truth[j - 40].inverse().compose(D).compose(truth[j]), f"false-g0-{j}")]
+             for j in range(45, 50)}
+    return odometry, truth, extra
+
+
 def _late_loop_against_a_confirmed_false_group(contest: bool, late: range = range(50, 65)) -> Session:
     """Three laps of the square walk with odometry alone; a false group (5..9 -> 45..49, 1.4 m aside) fits the
     weak dead reckoning of a lap: 3 members in a consistent set at d² 24-26 ≤ 27.9, then 2 dependents on strong
     gates through them. It is confirmed at the full check of review 100. At pose 105 a front-end reports the true
     closures ``j - 40 -> j`` for ``late`` (by default 10..24 -> 50..64) late: their lightest path runs through the
     group, so the estimate it bent refuses most of them (d² 30-179)."""
-    g = _graph(155)
-    odometry = PoseGraph("square", planar=False, edges=[e for e in g.edges if e.j == e.i + 1], initial=g.initial,
-                         has_vertices=True)
-    truth = _truth(155)
-    D = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 1.4, 0]))
-    extra = {j: [_closure(j - 40, j, truth[j - 40].inverse().compose(D).compose(truth[j]), f"false-g0-{j}")]
-             for j in range(45, 50)}
+    odometry, truth, extra = _odometry_laps_with_a_false_group(155)
     extra[105] = [_closure(j - 40, j, truth[j - 40].between(truth[j]), f"true-late-{j}") for j in late]
     # calibrate=False: five closures would not calibrate σ0², and a group is confirmed only once it is
     config = ConsistencyConfig(contest_confirmed=contest, confirm_after=5, calibrate=False)
@@ -1319,13 +1326,7 @@ def _group_refuted_after_the_fit_check_took_a_member(monkeypatch, old: bool) -> 
     monkeypatch.setattr(ConsistencyVerifier, "_group_d2", group_d2)
     if old:
         monkeypatch.setattr(ConsistencyVerifier, "_fitted_out", lambda self, indices: [])
-    g = _graph(110)
-    odometry = PoseGraph("square", planar=False, edges=[e for e in g.edges if e.j == e.i + 1], initial=g.initial,
-                         has_vertices=True)
-    truth = _truth(110)
-    D = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 1.4, 0]))
-    extra = {j: [_closure(j - 40, j, truth[j - 40].inverse().compose(D).compose(truth[j]), f"false-g0-{j}")]
-             for j in range(45, 50)}
+    odometry, _, extra = _odometry_laps_with_a_false_group(110)
     config = ConsistencyConfig(confirm_after=1000, calibrate=False)
     return _run(_with_extra(odometry, extra)[:102], ConsistencyVerifier(config))
 
