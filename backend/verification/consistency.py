@@ -1397,20 +1397,22 @@ class ConsistencyVerifier(Verifier):
         without it later, from the next full check, is judged once more (:meth:`_regate_moved`)."""
         changes: list[Decision] = []
         live = self._live(members)
+        fitted = self._fitted_out(members)  # its claim falls with the group: not re-admitted against their bend
         self._strain_next = self._strain_next or bool(live)  # the estimate they bent is solved without them
-        for e in self._fitted_out(members):  # its claim falls with the group: not re-admitted against their bend
-            e.refuted, e.batch = True, self._reviews
-            e.spared = e.spared or final
-            text = why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
-            e.reason = f"{_who(e.candidate)}: retracted by the fit check, then {text}"
-            changes.append(Decision(e.candidate, Status.RETRACTED, e.reason))
-        for e in live:
+
+        def text(e: _Entry) -> str:
+            return why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
+
+        for e in fitted + live:
             e.refuted = True
             e.spared = e.spared or final
+        for e in fitted:  # already out of the graph: a new reason, not a second retraction
+            e.batch, e.reason = self._reviews, f"{_who(e.candidate)}: retracted by the fit check, then {text(e)}"
+            changes.append(Decision(e.candidate, Status.RETRACTED, e.reason))
+        for e in live:
             # accepted in this very review: it never reached the graph, so it is simply rejected
             status = Status.REJECTED if e.batch == self._reviews else Status.RETRACTED
-            text = why[e.candidate.index] if isinstance(why, dict) else f"its group of {len(live)} is {why}"
-            changes.append(self._set(e, status, f"{_who(e.candidate)}: {text}"))
+            changes.append(self._set(e, status, f"{_who(e.candidate)}: {text(e)}"))
             self._link(e, False)
         for i in dependents:  # they leaned on it: judged again, from the next review
             e = self._entries[i]
