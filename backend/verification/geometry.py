@@ -29,6 +29,16 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 
+def _ranks(chains: list[int]) -> list[int]:
+    """Each node's place along its chain, nodes listed in the order they were added."""
+    seen: dict[int, int] = {}
+    ranks = []
+    for c in chains:
+        seen[c] = seen.get(c, -1) + 1
+        ranks.append(seen[c])
+    return ranks
+
+
 def world_covariance(T_v: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
     Ad = T_v.AdjointMap()
     return Ad @ cov @ Ad.T
@@ -299,6 +309,7 @@ class PathCovariance:
         # give the chain's path bound between two of its nodes in O(1) (_P per node, _chain/_parent_edge).
         self._P = np.zeros((1024, 6, 6))
         self._chain: list[int] = []
+        self._rank: list[int] = []  # a node's place along its chain
         self._parent_edge: list[int] = []
         self._tails: list[int] = []
         self._H: list[gtsam.Pose3] = []  # dead reckoning along its chain from the chain's first node
@@ -332,6 +343,8 @@ class PathCovariance:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update({**state, **self._caches()})
+        if "_rank" not in state:  # saved before it was kept: a chain's nodes were added in its order
+            self._rank = _ranks(self._chain)
         if "_shared" not in state:  # saved before it was kept
             self._shared = {e for edges in self._pair_edges.values() if len(edges) > 1 for e in edges}
 
@@ -358,6 +371,12 @@ class PathCovariance:
     def add(self, key_u: int, key_v: int, cov: np.ndarray, T_v: gtsam.Pose3, z: gtsam.Pose3) -> int:
         """Add the factor ``u -> v`` measuring ``z`` (covariance ``cov`` in its own frame, ``T_v`` the current
         estimate of v)."""
+        if key_u not in self._node and key_v in self._node:
+            # Odometry stated from a new pose to a known one (w10000's g2o: r/1 -> r/0) is kept as the same factor
+            # read forwards (its whitened error is the same), so that it extends the known pose's chain: stored as
+            # given, every pose began a chain of its own and the chains' bounds and strain saw no odometry.
+            Ad = z.AdjointMap()
+            return self.add(key_v, key_u, Ad @ cov @ Ad.T, T_v.compose(z.inverse()), z.inverse())
         leaf = key_u not in self._node or key_v not in self._node
         extends = key_u in self._node and key_v not in self._node
         u, v = self._id(key_u), self._id(key_v)
@@ -406,9 +425,11 @@ class PathCovariance:
             if n == v and extends and self._tails[self._chain[u]] == u:
                 chain = self._chain[u]
                 self._tails[chain] = v
+                self._rank.append(self._rank[u] + 1)
             else:  # a new chain (its first node, or a node reached from the middle of a chain)
                 chain = len(self._tails)
                 self._tails.append(n)
+                self._rank.append(0)
             self._chain.append(chain)
             self._parent_edge.append(-1)
             self._H.append(gtsam.Pose3())
@@ -421,6 +442,13 @@ class PathCovariance:
         if a is None or b is None or self._chain[a] != self._chain[b]:
             return None
         return self._P[max(a, b)] - self._P[min(a, b)]
+
+    def chain_apart(self, key_a: int, key_b: int) -> int | None:
+        """How many poses apart ``a`` and ``b`` lie along the chain of odometry that holds both (None if none)."""
+        a, b = self._node.get(key_a), self._node.get(key_b)
+        if a is None or b is None or self._chain[a] != self._chain[b]:
+            return None
+        return abs(self._rank[a] - self._rank[b])
 
     def chain_measured(self, key_a: int, key_b: int) -> tuple[gtsam.Pose3, np.ndarray] | None:
         """:meth:`measured` along the chain of odometry joining ``a`` and ``b`` (None unless one chain holds

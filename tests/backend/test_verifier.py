@@ -373,6 +373,46 @@ def test_lightest_paths_and_refresh_on_a_random_graph(monkeypatch, radius):
                                    rtol=1e-12, atol=1e-12)
 
 
+def test_odometry_stated_from_the_newer_pose_extends_the_chain_as_if_stated_forwards():
+    """w10000's g2o states its odometry ``r/1 -> r/0``: each such factor must extend the chain of the pose it
+    reaches (not begin one per pose), with the same chain bound, dead reckoning, strain and error."""
+    from backend.verification.geometry import pose_arrays
+
+    rng = np.random.default_rng(5)
+    n = 12
+    poses = [_random_pose(rng)]
+    for _ in range(n - 1):
+        poses.append(poses[-1].compose(_random_pose(rng)))
+    covs = []
+    for _ in range(n - 1):
+        A = rng.normal(size=(6, 6))
+        covs.append(A @ A.T + 0.1 * np.eye(6))
+    forwards, backwards = PathCovariance(), PathCovariance()
+    for k in range(1, n):
+        z = poses[k - 1].between(poses[k]).compose(gtsam.Pose3.Expmap(0.01 * rng.normal(size=6)))
+        forwards.add(k - 1, k, covs[k - 1], poses[k], z)
+        Ad = z.AdjointMap()  # the same measurement stated from k to k - 1
+        backwards.add(k, k - 1, Ad @ covs[k - 1] @ Ad.T, poses[k - 1], z.inverse())
+    # pose 0 is a chain of its own either way: the first factor creates both of its poses
+    assert len(backwards._tails) == len(forwards._tails) == 2
+    values = gtsam.Values()
+    for k, p in enumerate(poses):
+        values.insert(k, p)
+    for paths in (forwards, backwards):  # world covariances at one estimate (added, each at its own guess)
+        paths.refresh(*pose_arrays(values))
+    for a, b in [(1, n - 1), (3, 7), (9, 2)]:
+        np.testing.assert_allclose(backwards.chain_world(a, b), forwards.chain_world(a, b), rtol=1e-9, atol=1e-12)
+        h_b, _ = backwards.chain_measured(a, b)
+        h_f, _ = forwards.chain_measured(a, b)
+        np.testing.assert_allclose(h_b.matrix(), h_f.matrix(), atol=1e-12)
+        assert backwards.chain_apart(a, b) == forwards.chain_apart(a, b) == abs(a - b)
+    for paths in (forwards, backwards):
+        keys_u, keys_v, _, _ = paths.chain_factors()
+        assert keys_u.tolist() == list(range(1, n - 1)) and keys_v.tolist() == list(range(2, n))
+    errors = [sum(paths._factor(e).error(values) for e in range(n - 1)) for paths in (forwards, backwards)]
+    assert errors[1] == pytest.approx(errors[0], rel=1e-9)
+
+
 def test_a_graph_without_some_factors_is_reused_only_while_it_keeps_the_same_factors():
     """A masked search reuses the graph it built before when only hidden factors and chain extensions came since
     (a group's new member, the next poses), and finds there what a graph built afresh finds; a factor it would
