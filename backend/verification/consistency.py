@@ -21,8 +21,13 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    is accepted when a mutually consistent set (PCM maximum clique, the search bounded by ``clique_budget``
    nodes) of at least ``min_support`` candidates holds it, or (``support_share``, off by default) when it agrees
    with that share of the clique's members (the clique is often the recent accepted closures themselves, one of
-   which may refuse a true candidate whose cycle with it runs through a bent stretch of the estimate), and
-   rejected after ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a
+   which may refuse a true candidate whose cycle with it runs through a bent stretch of the estimate). Weakly
+   gated candidates outside that clique are accepted as a second consistent set of ``second_set`` candidates when
+   none of them fails the pairwise test with a member of the clique on short legs (``informative_span``): the test
+   neglects the estimate's uncertainty along the legs, so a loop closed far from the supports fails it with some
+   of them however true it is (manhattan random 10 %: 43 true closures timed out, ATE 0.894 m against 0.772 m
+   outlier-free; with the second set 0.774 m). A weak candidate in neither is rejected after
+   ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a
    closure came or went (accepted closures tighten the paths).
 4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
 5. Fit check: after each update, closures accepted within ``recent_batches`` (and every accepted closure
@@ -206,6 +211,17 @@ class ConsistencyConfig(BaseModel):
                                  "intel identical on all 17 rows; garage random 500 % ATE 1.013 -> 0.298 mm "
                                  "(outlier-free), no false. Off until a share says more than the gate. See "
                                  ":meth:`ConsistencyVerifier._agreeing`.")
+    second_set: int = Field(default=2, ge=0, description="Weakly gated candidates outside the maximum clique are "
+                            "accepted as a second mutually consistent set of at least this many candidates (0: "
+                            "never) while the maximum clique holds ``min_support`` and none of them fails the "
+                            "pairwise test with one of its members on informative legs (``informative_span``). "
+                            "Measured on manhattan (seed 1): random 10 % ATE 0.894 -> 0.774 m (recall 0.963 -> "
+                            "0.974), local 500 % 12 -> 11 false closures, local-group 500 % 59 -> 56 (ATE 0.965 -> "
+                            "0.729 m); a second set of 3: random 10 % 0.848 m. See "
+                            ":meth:`ConsistencyVerifier._second_set`.")
+    informative_span: int = Field(default=50, ge=0, description="A pairwise test is informative when each end of one "
+                                  "closure lies within this many poses of an end of the other along one odometry "
+                                  "chain: the estimate's legs between them, which the test neglects, are short.")
     clique_budget: int = Field(default=20_000, ge=1, description="Nodes a maximum-clique search may visit; past "
                                "them the best clique found is taken (the branch cut completed greedily) and the "
                                "reason says so. 30-70 µs a node on random pools of 120-250 at density 0.8-0.9 "
@@ -498,6 +514,7 @@ class ConsistencyVerifier(Verifier):
         self._accepted: list[int] = []  # candidate indices in order of acceptance
         self._accepted_at: list[tuple[int, int]] = []  # (review, candidate index) of every acceptance
         self._clique_memo: tuple[tuple[int, ...], set[int], bool] = ((), set(), False)  # (pool, clique, cut)
+        self._second_memo: tuple[tuple[int, ...], set[int]] = ((), set())  # (candidates outside it, second set)
         self._view: MarginalView | None = None
         self._units: list[float] = []  # d² / median χ²(dof) of accepted closures at their gate
         self._sorted_window: tuple[int, list[float]] | None = None  # (len(_units), its window sorted): a cache
@@ -543,7 +560,8 @@ class ConsistencyVerifier(Verifier):
                               **state,
                               "_group_by_edge": ((), {}), "_confirmed_by_edge": (-1, {}, {}), "_through": (-1, {}),
                               "_lean_changes": 0,
-                              "_clique_memo": ((), set(), False), "_measures": None})
+                              "_clique_memo": ((), set(), False), "_second_memo": ((), set()),
+                              "_measures": None})
         self._failed_first = sum(self._first_gates)
         # checkpoints before the tail measure: their first gates count as neither band nor shoulder
         self._tails = [0] * (len(self._first_gates) - len(self._tails)) + self._tails
@@ -1031,6 +1049,7 @@ class ConsistencyVerifier(Verifier):
             # a candidate that fits the estimate is consistent with every support (the pairwise test reads the
             # estimate), so one judged again after a time-out because it fits must find its set among the candidates
             candidates = len(clique - set(support))
+            second = self._second_set([i for i, _, _ in weak], clique)
             for index, d2, ratio in weak:
                 entry = self._entries[index]
                 strong = ratio <= self.config.weak_gate_ratio
@@ -1046,6 +1065,8 @@ class ConsistencyVerifier(Verifier):
                 # a candidate contesting a confirmed group needs more candidates in its set than the group has members
                 joins = index in clique and len(clique) >= self.config.min_support and (
                     not entry.fitted or candidates >= self.config.min_support) and candidates > entry.contested
+                in_second = not joins and index in second and not entry.contested
+                joins = joins or in_second
                 agreeing = None if strong or joins or entry.fitted or entry.contested else self._agreeing(index, clique)
                 among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
                 wanted = f"{self.config.min_support}" + (f" with more than {entry.contested} candidates (the live "
@@ -1053,9 +1074,12 @@ class ConsistencyVerifier(Verifier):
                                                          if entry.contested else "")
                 if not beaten and (strong or joins or agreeing):
                     if not strong:
-                        entry.group = self._group_of({index, *agreeing} if agreeing else clique)
+                        entry.group = self._group_of({index, *agreeing} if agreeing else second if in_second
+                                                     else clique)
                     why += (f"; agrees with {len(agreeing)} of the maximum clique of {len(clique)} over {over} "
                             "(PCM)" if agreeing else
+                            f"; in a second consistent set of {len(second)}, in no informative conflict with the "
+                            f"maximum clique of {len(clique)} over {over}" if in_second else
                             f"; in a mutually consistent set of {len(clique)} (PCM maximum clique over {over})")
                     changes.append(self._accept(entry, why))
                 elif entry.reviews >= self.config.max_pending_reviews:
@@ -1071,6 +1095,50 @@ class ConsistencyVerifier(Verifier):
                                              f"{wanted} (largest now {len(clique)}{among})"))
         self._pending = still
         return [c for c in changes if c is not None]
+
+    def _second_set(self, weak: list[int], clique: set[int]) -> set[int]:
+        """Weakly gated candidates outside the maximum clique that form a consistent set of ``second_set`` (empty if
+        none). The maximum clique over a pool is one set, mostly the recent accepted closures that support it, and
+        the pairwise test neglects the estimate's uncertainty along the cycle's legs: a loop closed far from them
+        fails it with some of them however true it is, and its candidates time out. Measured on manhattan random
+        10 % at review 560: a true candidate 529 -> 553 (d²/σ0² 4.2) failed with 5 of 15 supports at d² 28-96,
+        and 1.4-4.9 with the odometry of the legs added (its covariance 3-9 times the closure's). So a second set
+        is held back only by a conflict the test can tell: with a member of the maximum clique whose ends lie
+        within ``informative_span`` poses of its own. Its members are candidates (no supports), and two claims of
+        one loop that agree are evidence a support is not: a candidate that fits the estimate passes the test
+        with every support. Timed-out candidates judged again (``fitted``) and contests are left to the maximum
+        clique's rules."""
+        need = self.config.second_set
+        rest = [i for i in weak if i not in clique and not self._entries[i].fitted]
+        if not need or len(rest) < need or len(clique) < self.config.min_support:
+            return set()
+        key = (*rest, -1, *sorted(clique))  # pair results are cached: the same candidates, the same set
+        if self._second_memo[0] != key:
+            self._second_memo = (key, self._second_of(rest, clique))
+        return self._second_memo[1]
+
+    def _second_of(self, rest: list[int], clique: set[int]) -> set[int]:
+        found, _ = self._max_clique(rest)
+        if len(found) < self.config.second_set:
+            return set()
+        for m in found:
+            for c in clique:
+                if not self._pair_ok(m, c) and self._informative(self._entries[m].candidate,
+                                                                 self._entries[c].candidate):
+                    return set()
+        return set(found)
+
+    def _informative(self, i: Candidate, j: Candidate) -> bool:
+        """Whether the pairwise test of ``i`` and ``j`` has short legs: each end of ``i`` within
+        ``informative_span`` poses of an end of ``j``, along one odometry chain, in either orientation."""
+        span = self.config.informative_span
+
+        def near(key_a: int, key_b: int) -> bool:
+            apart = self._paths.chain_apart(key_a, key_b)
+            return apart is not None and apart <= span
+
+        return (near(i.key_from, j.key_from) and near(i.key_to, j.key_to)) or (
+            near(i.key_from, j.key_to) and near(i.key_to, j.key_from))
 
     def _agreeing(self, index: int, clique: set[int]) -> list[int] | None:
         """The members of the maximum clique that a candidate outside it agrees with, if they are

@@ -811,9 +811,11 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
 
     graph = catalogue.load_graph("sphere2500")
     batches, _ = outliers.labelled_stream(graph, "local-group", 1.0, 1)
-    # Without the new solves a strained estimate asks for, nor the time-outs judged again: they change which groups
-    # stand early on this stream (with the time-outs judged again, none is confirmed early).
-    config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False, timeout_regates=0)
+    # Without the new solves a strained estimate asks for, the time-outs judged again or second sets: they change
+    # which groups stand early on this stream (with the time-outs judged again, or second sets, none is confirmed
+    # early).
+    config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False, timeout_regates=0,
+                               second_set=0)
     session = _run(batches[:900], ConsistencyVerifier(config))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
@@ -885,10 +887,12 @@ def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_esti
     592. They fit the estimate without the group: judged again as new candidates, accepted at review 595. (On this
     path five false closures accepted at reviews 393-546 stand until the fit check retracts them at 601.) Without
     that they stay retracted to the end of the stream (ATE 5.6 mm against the outlier-free 0.30). Run with
-    ``timeout_regates=0``: with candidates judged again after their time-outs the stream takes another path, where
-    these four are accepted in a consistent set of 11 and no false closure stands at pose 650."""
+    ``timeout_regates=0`` and ``second_set=0``: with candidates judged again after their time-outs the stream takes
+    another path, where these four are accepted in a consistent set of 11 and no false closure stands at pose 650
+    (and another with second sets)."""
     _turned_away_then_judged_again("local", 1.0, 650, ["true-e561", "true-e562", "true-e563", "true-e565"],
-                                   "retracted", "group of 9 is refuted", on={"timeout_regates": 0})
+                                   "retracted", "group of 9 is refuted", on={"timeout_regates": 0, "second_set": 0},
+                                   off={"moved_factor": 0, "second_set": 0})
 
 
 def test_candidates_that_waited_in_vain_for_a_consistent_set_are_judged_again_together_once_they_fit(
@@ -902,7 +906,8 @@ def test_candidates_that_waited_in_vain_for_a_consistent_set_are_judged_again_to
     row's precision fails.)"""
     _turned_away_then_judged_again("local", 5.0, 1252, ["true-e3902", "true-e3941", "true-e3942", "true-e3948",
                                                         "true-e3974", "true-e3977"], "rejected", "no consistent set",
-                                   dataset="manhattan", off={"timeout_regates": 0}, clean=False)
+                                   dataset="manhattan", off={"timeout_regates": 0, "second_set": 0}, clean=False,
+                                   on={"second_set": 0})  # second sets accept them before they time out
 
 
 def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_candidates_not_of_supports(
@@ -916,7 +921,9 @@ def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_can
     from backend import catalogue
 
     batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), "random-group", 5.0, 1)
-    session = _run(batches[:350])
+    # with second sets the stream takes another course: 168->217 is accepted in a clique at review 233 and
+    # retracted at 234, without a time-out
+    session = _run(batches[:350], ConsistencyVerifier(ConsistencyConfig(second_set=0)))
     history = [(d.batch, d.status, d.reason) for d in session.decisions if d.id == "false-g403-8057"]
     assert any(status == "rejected" and "no consistent set" in why for _, status, why in history)
     again = [(batch, why) for batch, status, why in history if status == "pending" and "after a time-out" in why]
@@ -1189,6 +1196,65 @@ def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with
     if accepted:
         assert joined == [(7, joined[0][1])] and f"agrees with {agree} of the maximum clique of 5" in joined[0][1]
     assert ConsistencyConfig().support_share == 0
+
+
+@pytest.mark.parametrize("informative, second_set, accepted", [(False, 2, True), (True, 2, False), (False, 0, False),
+                                                              (False, 3, False)])
+def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_consistent_set(
+        monkeypatch, informative, second_set, accepted):
+    """``second_set``: two weakly gated candidates that agree with each other but not with one of the supports
+    (the maximum clique) are accepted together, in one new group, unless that conflict is informative (short
+    legs), or the set is smaller than ``second_set``."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    z = gtsam.Pose3()
+    spec = parse_factors([_closure(0, 1, z, "c")])[0]
+    verifier = ConsistencyVerifier(ConsistencyConfig(second_set=second_set))
+    for index in range(7):
+        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6),
+                                          Status.PENDING if index < 2 else Status.ACCEPTED, 0, reviews=1)
+        if index < 2:
+            verifier._entries[index].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
+    verifier._accepted = [2, 3, 4, 5, 6]
+    supports = {2, 3, 4, 5, 6}
+    verifier._pair_rows[0] = ({1} | supports, {1, 3, 4, 5, 6})  # 0 fails with the support 2
+    verifier._pair_rows[1] = ({0} | supports, {0} | supports)
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique",
+                        lambda self, pool: (sorted(supports) if 2 in pool else list(pool), False))
+    monkeypatch.setattr(ConsistencyVerifier, "_informative", lambda self, i, j: informative)
+    joined = []
+    monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: joined.append((e.group, why)))
+    verifier._pending = [0, 1]
+    verifier._judge_pending()
+    assert len(joined) == (2 if accepted else 0) and verifier._pending == ([] if accepted else [0, 1])
+    if accepted:
+        assert joined[0][0] == joined[1][0] is not None
+        assert all("in a second consistent set of 2, in no informative conflict with the maximum clique of 5"
+                   in why for _, why in joined)
+
+
+def test_a_pairwise_test_is_informative_when_the_ends_lie_close_along_the_odometry():
+    """``_informative``: each end of one closure within ``informative_span`` poses of an end of the other along one
+    chain of odometry, in either orientation."""
+    verifier = ConsistencyVerifier(ConsistencyConfig(informative_span=50))
+    rng = np.random.default_rng(2)
+    poses = [gtsam.Pose3()]
+    for k in range(1, 120):
+        poses.append(poses[-1].compose(_random_pose(rng)))
+        verifier._paths.add(k - 1, k, np.eye(6), poses[k], poses[k - 1].between(poses[k]))
+
+    def closure(a: int, b: int) -> Candidate:
+        spec = parse_factors([_closure(a, b, gtsam.Pose3(), "c")])[0]
+        return Candidate(0, spec, a, b, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+
+    assert verifier._informative(closure(10, 60), closure(12, 58))
+    assert verifier._informative(closure(10, 100), closure(98, 12))  # stated the other way round
+    assert verifier._informative(closure(10, 100), closure(60, 110))  # 50 and 10 poses apart
+    assert not verifier._informative(closure(10, 100), closure(61, 110))  # 51
+    assert not verifier._informative(closure(10, 60), closure(80, 95))
+    assert not verifier._informative(closure(10, 60), closure(12, 200))  # 200 is not in the graph
 
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
@@ -1469,7 +1535,9 @@ def test_the_batch_test_refutes_false_groups_that_fit_closure_by_closure(shared_
 
     graph = catalogue.load_graph("manhattan")
     batches, _ = outliers.labelled_stream(graph, "local-group", 5.0, 1)
-    session = _run(batches[:2300], ConsistencyVerifier(ConsistencyConfig(batch_check=True, batch_calibrate=False)))
+    # measured without second sets (with them, 36 of the 41 closures it refutes are false)
+    session = _run(batches[:2300], ConsistencyVerifier(ConsistencyConfig(batch_check=True, batch_calibrate=False,
+                                                                         second_set=0)))
     refuted = [d for d in session.decisions if "refuted by the batch test" in d.reason]
     assert len(refuted) >= 30 and sum(outliers.is_false(d.id) for d in refuted) >= 0.9 * len(refuted)
     status = _status(session)
