@@ -219,6 +219,11 @@ class ConsistencyConfig(BaseModel):
                             "0.974), local 500 % 12 -> 11 false closures, local-group 500 % 59 -> 56 (ATE 0.965 -> "
                             "0.729 m); a second set of 3: random 10 % 0.848 m. See "
                             ":meth:`ConsistencyVerifier._second_set`.")
+    second_pool: int = Field(default=64, ge=1, description="Most recent weakly gated candidates outside the maximum "
+                             "clique a second set is searched among: the pool changes at every review, and on "
+                             "garage local 500 % (seed 1) searches over up to 250 of them ran the row past 7 CPU "
+                             "minutes (167 s without second sets; with at most 64, 111 s, ATE 7.4 -> 2.4 mm). "
+                             "manhattan random 10 % and local-group 500 % decide alike (decision logs identical).")
     informative_span: int = Field(default=50, ge=0, description="A pairwise test is informative when each end of one "
                                   "closure lies within this many poses of an end of the other along one odometry "
                                   "chain: the estimate's legs between them, which the test neglects, are short.")
@@ -1109,7 +1114,7 @@ class ConsistencyVerifier(Verifier):
         with every support. Timed-out candidates judged again (``fitted``) and contests are left to the maximum
         clique's rules."""
         need = self.config.second_set
-        rest = [i for i in weak if i not in clique and not self._entries[i].fitted]
+        rest = [i for i in weak if i not in clique and not self._entries[i].fitted][-self.config.second_pool:]
         if not need or len(rest) < need or len(clique) < self.config.min_support:
             return set()
         key = (*rest, -1, *sorted(clique))  # pair results are cached: the same candidates, the same set
