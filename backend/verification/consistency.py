@@ -425,6 +425,7 @@ class _Entry:
     timed_out: int = 0  # times it was rejected for want of a consistent set; > 0 while its latest rejection is one
     fitted: bool = False  # judged again after a time-out because it fits the estimate: its set excludes supports
     contested: int = 0  # live members of the largest confirmed group its latest gate contests
+    conflicts: bool = False  # its latest gate passed only without the provisional (or confirmed) groups
 
     @property
     def Z(self) -> np.ndarray:
@@ -1111,10 +1112,13 @@ class ConsistencyVerifier(Verifier):
         is held back only by a conflict the test can tell: with a member of the maximum clique whose ends lie
         within ``informative_span`` poses of its own. Its members are candidates (no supports), and two claims of
         one loop that agree are evidence a support is not: a candidate that fits the estimate passes the test
-        with every support. Timed-out candidates judged again (``fitted``) and contests are left to the maximum
-        clique's rules."""
+        with every support. Timed-out candidates judged again (``fitted``), and candidates that pass only without
+        the groups they contradict, are left to the maximum clique's rules: measured on w10000 random-group 10 %
+        (seed 1), two members of a false group that way formed a second set of 2 at review 1,785, the rest of
+        the group followed in cliques, and 20 false closures stood at pose 4,000 (none without second sets)."""
         need = self.config.second_set
-        rest = [i for i in weak if i not in clique and not self._entries[i].fitted][-self.config.second_pool:]
+        rest = [i for i in weak if i not in clique and not self._entries[i].fitted
+                and not self._entries[i].conflicts][-self.config.second_pool:]
         if not need or len(rest) < need or len(clique) < self.config.min_support:
             return set()
         key = (*rest, -1, *sorted(clique))  # pair results are cached: the same candidates, the same set
@@ -1269,7 +1273,7 @@ class ConsistencyVerifier(Verifier):
         the measurements without them if that passes (the candidate contradicts a group, not the evidence); else
         None. With ``contest_confirmed``, also without the confirmed groups on its lightest path (``confirmed``
         True; ``entry.contested`` is then the largest one's live members, which its set must outnumber)."""
-        entry.contested = 0
+        entry.contested, entry.conflicts = 0, False
         contest = self.config.contest_confirmed and bool(self._confirmed)
         if d2 <= self.strict_gate or not (self._groups or contest):
             return None
@@ -1284,11 +1288,13 @@ class ConsistencyVerifier(Verifier):
             alone = self._cycle_d2(entry, prov + confirmed)
             if alone is not None and alone <= self.strict_gate:  # its set must outnumber them (_judge_pending)
                 entry.contested = max(len(self._live(self._confirmed[g][1])) for g in groups)
+                entry.conflicts = True
                 return alone, True
         if not set(prov).intersection(path):
             return None  # its poses are not linked through a group: no group is what it contradicts
         alone = self._cycle_d2(entry, prov)
-        return (alone, False) if alone is not None and alone <= self.strict_gate else None
+        entry.conflicts = alone is not None and alone <= self.strict_gate
+        return (alone, False) if entry.conflicts else None
 
     def _confirmed_on(self, path: list[int]) -> tuple[list[int], set[int]]:
         """The graph edges (members' and dependents') of the confirmed groups with an edge on ``path``, and those

@@ -1198,13 +1198,15 @@ def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with
     assert ConsistencyConfig().support_share == 0
 
 
-@pytest.mark.parametrize("informative, second_set, accepted", [(False, 2, True), (True, 2, False), (False, 0, False),
-                                                              (False, 3, False)])
+@pytest.mark.parametrize("informative, second_set, conflicts, accepted", [
+    (False, 2, False, True), (True, 2, False, False), (False, 0, False, False), (False, 3, False, False),
+    (False, 2, True, False)])
 def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_consistent_set(
-        monkeypatch, informative, second_set, accepted):
+        monkeypatch, informative, second_set, conflicts, accepted):
     """``second_set``: two weakly gated candidates that agree with each other but not with one of the supports
     (the maximum clique) are accepted together, in one new group, unless that conflict is informative (short
-    legs), or the set is smaller than ``second_set``."""
+    legs), the set is smaller than ``second_set``, or one of them passed its gate only without the groups it
+    contradicts (it must win a consistent set of ``min_support``)."""
     from backend.verification.base import Status
     from backend.verification.consistency import _Entry
 
@@ -1217,6 +1219,7 @@ def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_con
                                           Status.PENDING if index < 2 else Status.ACCEPTED, 0, reviews=1)
         if index < 2:
             verifier._entries[index].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
+    verifier._entries[1].conflicts = conflicts
     verifier._accepted = [2, 3, 4, 5, 6]
     supports = {2, 3, 4, 5, 6}
     verifier._pair_rows[0] = ({1} | supports, {1, 3, 4, 5, 6})  # 0 fails with the support 2
