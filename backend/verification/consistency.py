@@ -1115,13 +1115,16 @@ class ConsistencyVerifier(Verifier):
         with every support. Timed-out candidates judged again (``fitted``), and candidates that pass only without
         the groups they contradict, are left to the maximum clique's rules: measured on w10000 random-group 10 %
         (seed 1), two members of a false group that way formed a second set of 2 at review 1,785, the rest of
-        the group followed in cliques, and 20 false closures stood at pose 4,000 (none without second sets)."""
+        the group followed in cliques, and 20 false closures stood at pose 4,000 (none without second sets).
+        With no supports to answer to, its members' agreement is also tested over σ0² (:meth:`_agree`), once σ0² is
+        known (``calibration_min_samples``). Measured on garage local 100 %, first 700 poses, without that: 62 of
+        76 closures accepted in second sets were false, 53 false closures stood, graph error 6,151 (0.113 with
+        it). Waiting for σ0² to settle instead cost manhattan random 10 % its gain (ATE 0.828 m against 0.774)."""
         need = self.config.second_set
-        rest = [i for i in weak if i not in clique and not self._entries[i].fitted
-                and not self._entries[i].conflicts][-self.config.second_pool:]
-        if not need or len(rest) < need or len(clique) < self.config.min_support:
+        rest = [i for i in weak if i not in clique and not self._entries[i].conflicts][-self.config.second_pool:]
+        if not need or len(rest) < need or len(clique) < self.config.min_support or not self.calibrated:
             return set()
-        key = (*rest, -1, *sorted(clique))  # pair results are cached: the same candidates, the same set
+        key = (*rest, -1, *sorted(clique), self.variance_factor)  # pair results are cached: the same set
         if self._second_memo[0] != key:
             self._second_memo = (key, self._second_of(rest, clique))
         return self._second_memo[1]
@@ -1130,12 +1133,31 @@ class ConsistencyVerifier(Verifier):
         found, _ = self._max_clique(rest)
         if len(found) < self.config.second_set:
             return set()
+        if not self._agree([self._entries[i].candidate for i in found]):
+            return set()
         for m in found:
             for c in clique:
                 if not self._pair_ok(m, c) and self._informative(self._entries[m].candidate,
                                                                  self._entries[c].candidate):
                     return set()
         return set(found)
+
+    def _agree(self, cands: list[Candidate]) -> bool:
+        """Every pair of a second set closes its cycle over σ0², the odometry of its legs included (chain bounds;
+        a leg off every chain fails). The pairwise test takes the stated covariances and neglects the legs:
+        garage's stated covariances are so pessimistic (σ0² ~1e-3) that any two of its claims of one place pass
+        it, while on manhattan the legs' covariance is 3-9 times a closure's."""
+        pairs = [(a, b) for k, a in enumerate(cands) for b in cands[k + 1:]]
+        e, Ad_i, Ad_j, R_i, R_j = self._composed_cycles(pairs)
+        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
+        for n, (i, j) in enumerate(pairs):
+            W_B = self._paths.chain_world(i.key_to, j.key_to)
+            W_A = self._paths.chain_world(j.key_from, i.key_from)
+            if W_B is None or W_A is None:
+                return False
+            S[n] += (Ad_j[n] @ relative_covariance(W_B, self._pose(j.key_to)) @ Ad_j[n].T
+                     + relative_covariance(W_A, self._pose(i.key_from)))
+        return bool((mahalanobis2(e, S) / self.variance_factor <= self.strict_gate).all())
 
     def _informative(self, i: Candidate, j: Candidate) -> bool:
         """Whether the pairwise test of ``i`` and ``j`` has short legs: each end of ``i`` within

@@ -1198,15 +1198,17 @@ def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with
     assert ConsistencyConfig().support_share == 0
 
 
-@pytest.mark.parametrize("informative, second_set, conflicts, accepted", [
-    (False, 2, False, True), (True, 2, False, False), (False, 0, False, False), (False, 3, False, False),
-    (False, 2, True, False)])
+@pytest.mark.parametrize("informative, second_set, conflicts, calibrated, pair_d2, accepted", [
+    (False, 2, False, True, 10.0, True), (True, 2, False, True, 10.0, False), (False, 0, False, True, 10.0, False),
+    (False, 3, False, True, 10.0, False), (False, 2, True, True, 10.0, False), (False, 2, False, False, 10.0, False),
+    (False, 2, False, True, 20.0, False)])
 def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_consistent_set(
-        monkeypatch, informative, second_set, conflicts, accepted):
+        monkeypatch, informative, second_set, conflicts, calibrated, pair_d2, accepted):
     """``second_set``: two weakly gated candidates that agree with each other but not with one of the supports
     (the maximum clique) are accepted together, in one new group, unless that conflict is informative (short
-    legs), the set is smaller than ``second_set``, or one of them passed its gate only without the groups it
-    contradicts (it must win a consistent set of ``min_support``)."""
+    legs), the set is smaller than ``second_set``, one of them passed its gate only without the groups it
+    contradicts (it must win a consistent set of ``min_support``), σ0² is not known yet, or their agreement fails
+    over σ0² (:meth:`_agree`; here 0.5: d² 20 reads 40 > 27.9)."""
     from backend.verification.base import Status
     from backend.verification.consistency import _Entry
 
@@ -1220,6 +1222,10 @@ def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_con
         if index < 2:
             verifier._entries[index].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
     verifier._entries[1].conflicts = conflicts
+    verifier._units = [1.0] * (verifier.config.calibration_min_samples if calibrated else 0)
+    verifier.variance_factor = 0.5
+    monkeypatch.setattr(ConsistencyVerifier, "_agree", lambda self, cands: pair_d2 / verifier.variance_factor
+                        <= verifier.strict_gate)
     verifier._accepted = [2, 3, 4, 5, 6]
     supports = {2, 3, 4, 5, 6}
     verifier._pair_rows[0] = ({1} | supports, {1, 3, 4, 5, 6})  # 0 fails with the support 2
@@ -1258,6 +1264,47 @@ def test_a_pairwise_test_is_informative_when_the_ends_lie_close_along_the_odomet
     assert not verifier._informative(closure(10, 100), closure(61, 110))  # 51
     assert not verifier._informative(closure(10, 60), closure(80, 95))
     assert not verifier._informative(closure(10, 60), closure(12, 200))  # 200 is not in the graph
+
+
+def test_a_second_set_agrees_over_the_variance_factor_with_the_odometry_of_its_legs(monkeypatch):
+    """``_agree``: two closures of one loop, each 0.05 m and 0.01 rad off the truth (stated 0.01 m), agree when
+    the cycle's legs (two odometry steps, 0.1 m each) are in its covariance, and not without them; a claim 2 m
+    off does not; nor do they when σ0² says the stated covariances are 1,000 times too large; a leg off every
+    chain fails."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    rng = np.random.default_rng(4)
+    poses = {0: gtsam.Pose3()}
+    verifier = ConsistencyVerifier()
+    for k in range(1, 40):
+        step = gtsam.Pose3(gtsam.Rot3.Yaw(0.1), gtsam.Point3(1.0, 0.0, 0.0))
+        poses[k] = poses[k - 1].compose(step)
+        verifier._paths.add(k - 1, k, np.diag([1e-4] * 3 + [1e-2] * 3), poses[k], step)
+    verifier._view = _PosesView(poses)
+
+    def closure(index: int, a: int, b: int, offset: float = 0.0) -> Candidate:
+        noise = np.r_[0.01 * rng.normal(size=3), 0.05 * rng.normal(size=3) + [offset, 0, 0]]
+        z = poses[a].between(poses[b]).compose(gtsam.Pose3.Expmap(noise))
+        spec = parse_factors([_closure(a, b, z, f"c{index}")])[0]
+        model = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.01] * 3, [0.01] * 3])  # stated 5x too tight in t
+        candidate = Candidate(index, spec, a, b, z, model)
+        R = np.diag(np.r_[[1e-4] * 3, [1e-4] * 3])
+        verifier._entries[index] = _Entry(candidate, R, np.linalg.inv(R), Status.PENDING, 0)
+        return candidate
+
+    i, j, far = closure(0, 5, 30), closure(1, 7, 32), closure(2, 7, 32, offset=2.0)
+    assert verifier._agree([i, j])
+    assert not verifier._agree([i, far])
+    legs = verifier._paths.chain_world
+    monkeypatch.setattr(verifier._paths, "chain_world", lambda a, b: 0 * legs(a, b))
+    assert not verifier._agree([i, j])  # the legs' odometry is what lets them agree
+    monkeypatch.setattr(verifier._paths, "chain_world", legs)
+    verifier.variance_factor = 1e-3
+    assert not verifier._agree([i, j])
+    verifier.variance_factor = 1.0
+    poses[1000] = poses[32]  # a pose no chain holds
+    assert not verifier._agree([i, closure(3, 7, 1000)])
 
 
 def test_what_a_weak_gate_rejected_is_judged_again_only_at_the_strict_quantile():
