@@ -213,12 +213,13 @@ class ConsistencyConfig(BaseModel):
                                  ":meth:`ConsistencyVerifier._agreeing`.")
     second_set: int = Field(default=2, ge=0, description="Weakly gated candidates outside the maximum clique are "
                             "accepted as a second mutually consistent set of at least this many candidates (0: "
-                            "never) while the maximum clique holds ``min_support`` and none of them fails the "
-                            "pairwise test with one of its members on informative legs (``informative_span``). "
-                            "Measured on manhattan (seed 1): random 10 % ATE 0.894 -> 0.774 m (recall 0.963 -> "
-                            "0.974), local 500 % 12 -> 11 false closures, local-group 500 % 59 -> 56 (ATE 0.965 -> "
-                            "0.729 m); a second set of 3: random 10 % 0.848 m. See "
-                            ":meth:`ConsistencyVerifier._second_set`.")
+                            "never) while the maximum clique holds ``min_support``, none of them fails the pairwise "
+                            "test with one of its members on informative legs (``informative_span``), and they "
+                            "agree over σ0² with their legs' odometry. Measured (seed 1): manhattan's 17 rows ATE "
+                            "0.862-0.965 -> 0.729-0.784 m (0.772 outlier-free), recall 0.944-0.968 -> 0.956-0.974, "
+                            "local 500 % 12 -> 11 false closures, local-group 500 % 59 -> 56; garage local 500 % "
+                            "ATE 7.4 -> 4.9 mm; intel's 17 rows, garage's other 16 and sphere2500 local-group 50 % "
+                            "and 100 % as before. See :meth:`ConsistencyVerifier._second_set`.")
     second_pool: int = Field(default=64, ge=1, description="Most recent weakly gated candidates outside the maximum "
                              "clique a second set is searched among: the pool changes at every review, and on "
                              "garage local 500 % (seed 1) searches over up to 250 of them ran the row past 7 CPU "
@@ -1112,8 +1113,8 @@ class ConsistencyVerifier(Verifier):
         is held back only by a conflict the test can tell: with a member of the maximum clique whose ends lie
         within ``informative_span`` poses of its own. Its members are candidates (no supports), and two claims of
         one loop that agree are evidence a support is not: a candidate that fits the estimate passes the test
-        with every support. Timed-out candidates judged again (``fitted``), and candidates that pass only without
-        the groups they contradict, are left to the maximum clique's rules: measured on w10000 random-group 10 %
+        with every support (so candidates judged again after a time-out may join). Candidates that pass only
+        without the groups they contradict are left to the maximum clique's rules: measured on w10000 random-group 10 %
         (seed 1), two members of a false group that way formed a second set of 2 at review 1,785, the rest of
         the group followed in cliques, and 20 false closures stood at pose 4,000 (none without second sets).
         With no supports to answer to, its members' agreement is also tested over σ0² (:meth:`_agree`), once σ0² is
