@@ -1164,6 +1164,25 @@ def test_a_closure_that_lost_to_a_standing_rival_is_not_accepted_by_a_clique(mon
     assert accepted == [0]
 
 
+def _pool_verifier(config: ConsistencyConfig, n: int, pending: int) -> ConsistencyVerifier:
+    """A verifier holding ``n`` candidates 0 -> 1 with an identity measurement: the first ``pending`` of them pending
+    behind a weak gate that passed, the others accepted (the supports of a clique search)."""
+    from backend.verification.base import Status
+    from backend.verification.consistency import _Entry
+
+    z = gtsam.Pose3()
+    spec = parse_factors([_closure(0, 1, z, "c")])[0]
+    verifier = ConsistencyVerifier(config)
+    for index in range(n):
+        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6),
+                                          Status.PENDING if index < pending else Status.ACCEPTED, 0, reviews=1)
+        if index < pending:
+            verifier._entries[index].gated = (verifier._paths.version, 1.0, 50.0)
+    verifier._accepted = list(range(pending, n))
+    return verifier
+
+
 @pytest.mark.parametrize(("agree", "share", "accepted"), [(4, 0.8, True), (3, 0.8, False), (4, 0.0, False),
                                                           (2, 0.4, True), (1, 0.2, False)])
 def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with(monkeypatch, agree, share,
@@ -1172,20 +1191,9 @@ def test_a_candidate_outside_the_maximum_clique_joins_the_members_it_agrees_with
     weakly gated candidate that one of them refuses is left out of it; it joins the members it agrees with when
     they are ``support_share`` of the clique, and ``min_support - 1`` at least. Its group is the one of a member
     it joins. Off (0) by default, nothing joins."""
-    from backend.verification.base import Status
-    from backend.verification.consistency import _Entry
-
-    z = gtsam.Pose3()
-    spec = parse_factors([_closure(0, 1, z, "c")])[0]
-    verifier = ConsistencyVerifier(ConsistencyConfig(support_share=share))
-    for index in range(6):
-        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
-        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6),
-                                          Status.PENDING if index == 0 else Status.ACCEPTED, 0, reviews=1)
-    verifier._accepted = [1, 2, 3, 4, 5]
+    verifier = _pool_verifier(ConsistencyConfig(support_share=share), 6, pending=1)
     verifier._groups[7] = (0, [1])
     verifier._entries[1].group = 7
-    verifier._entries[0].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
     verifier._pair_rows[0] = ({1, 2, 3, 4, 5}, set(range(1, 1 + agree)))
     monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: ([1, 2, 3, 4, 5], False))
     joined = []
@@ -1209,24 +1217,12 @@ def test_weak_candidates_outside_the_maximum_clique_are_accepted_as_a_second_con
     legs), the set is smaller than ``second_set``, one of them passed its gate only without the groups it
     contradicts (it must win a consistent set of ``min_support``), σ0² is not known yet, or their agreement fails
     over σ0² (:meth:`_agree`; here 0.5: d² 20 reads 40 > 27.9)."""
-    from backend.verification.base import Status
-    from backend.verification.consistency import _Entry
-
-    z = gtsam.Pose3()
-    spec = parse_factors([_closure(0, 1, z, "c")])[0]
-    verifier = ConsistencyVerifier(ConsistencyConfig(second_set=second_set))
-    for index in range(7):
-        candidate = Candidate(index, spec, 0, 1, z, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
-        verifier._entries[index] = _Entry(candidate, np.eye(6), np.eye(6),
-                                          Status.PENDING if index < 2 else Status.ACCEPTED, 0, reviews=1)
-        if index < 2:
-            verifier._entries[index].gated = (verifier._paths.version, 1.0, 50.0)  # a weak gate that passed
+    verifier = _pool_verifier(ConsistencyConfig(second_set=second_set), 7, pending=2)
     verifier._entries[1].conflicts = conflicts
     verifier._units = [1.0] * (verifier.config.calibration_min_samples if calibrated else 0)
     verifier.variance_factor = 0.5
     monkeypatch.setattr(ConsistencyVerifier, "_agree", lambda self, cands: pair_d2 / verifier.variance_factor
                         <= verifier.strict_gate)
-    verifier._accepted = [2, 3, 4, 5, 6]
     supports = {2, 3, 4, 5, 6}
     verifier._pair_rows[0] = ({1} | supports, {1, 3, 4, 5, 6})  # 0 fails with the support 2
     verifier._pair_rows[1] = ({0} | supports, {0} | supports)
