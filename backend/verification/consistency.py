@@ -1150,7 +1150,7 @@ class ConsistencyVerifier(Verifier):
         it, while on manhattan the legs' covariance is 3-9 times a closure's."""
         pairs = [(a, b) for k, a in enumerate(cands) for b in cands[k + 1:]]
         e, Ad_i, Ad_j, R_i, R_j = self._composed_cycles(pairs)
-        S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
+        S = _cycles_cov(Ad_i, Ad_j, R_i, R_j)
         for n, (i, j) in enumerate(pairs):
             W_B = self._paths.chain_world(i.key_to, j.key_to)
             W_A = self._paths.chain_world(j.key_from, i.key_from)
@@ -1919,8 +1919,12 @@ class ConsistencyVerifier(Verifier):
 
 def _cycles_d2(e: np.ndarray, Ad_i: np.ndarray, Ad_j: np.ndarray, R_i: np.ndarray, R_j: np.ndarray) -> np.ndarray:
     """PCM's d² of stacked cycles, both measurements' covariances moved to the cycle's right end."""
-    S = Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
-    return mahalanobis2(e, S)
+    return mahalanobis2(e, _cycles_cov(Ad_i, Ad_j, R_i, R_j))
+
+
+def _cycles_cov(Ad_i: np.ndarray, Ad_j: np.ndarray, R_i: np.ndarray, R_j: np.ndarray) -> np.ndarray:
+    """Both measurements' covariances of stacked cycles, moved to the cycle's right end."""
+    return Ad_i @ R_i @ np.swapaxes(Ad_i, 1, 2) + Ad_j @ R_j @ np.swapaxes(Ad_j, 1, 2)
 
 
 def _clusters(entries: list[_Entry], gap: int) -> list[list[_Entry]]:
