@@ -7,6 +7,11 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import gtsam
+import numpy as np
+
+from backend.io.graphs import Edge, write_g2o
+
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
@@ -19,3 +24,25 @@ def load_benchmark(name: str):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])  # rad, m
+LAP = 20  # poses per lap of the square
+
+
+def square_g2o(path: Path, laps: int = 3, seed: int = 0) -> None:
+    """Laps of a 5 m square (one pose a metre, noisy odometry) with a closure from every other pose of a lap to
+    the pose a lap before: ``LAP`` poses a lap, 20 true closures in 3 laps."""
+    rng = np.random.default_rng(seed)
+    poses = [gtsam.Pose3()]
+    for k in range(1, laps * LAP):
+        turn = gtsam.Rot3.Rz(np.pi / 2 if k % 5 == 0 else 0.0)
+        poses.append(poses[-1].compose(gtsam.Pose3(turn, np.array([1.0, 0.0, 0.0]))))
+    info = np.diag(1 / SIGMAS**2)
+
+    def edge(i: int, j: int) -> Edge:
+        return Edge(i, j, poses[i].between(poses[j]).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * SIGMAS)), info)
+
+    edges = [edge(k - 1, k) for k in range(1, len(poses))]
+    edges += [edge(k - LAP, k) for k in range(LAP, len(poses), 2)]
+    write_g2o(dict(enumerate(poses)), edges, path)

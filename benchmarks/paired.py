@@ -1,0 +1,89 @@
+"""Paired timing of two configurations of one verifying stream, in one process: is B faster than A?
+
+    python benchmarks/paired.py --dataset manhattan --policy random --outliers 10% --seed 1 \\
+        --b '{"verifier_config": {"group_sample": 5}}' --rounds 3 --json out/p.json
+
+Each round streams the same labelled stream (``outliers.py``) through a session with configuration A, then one
+with B, and times ``Session.apply`` as ``verifier.py`` does. ``--a`` and ``--b`` are JSON overrides: top-level keys
+of :class:`~backend.session.SessionConfig`, and ``verifier_config`` for
+:class:`~backend.verification.ConsistencyConfig`. Both default to no override.
+
+Why paired: on a shared host the same stream's time moves by 10-25 % between runs minutes apart (manhattan's plain
+stream: 8.4 s and 10.6 s), so separate runs of ``verifier.py`` cannot tell a change of a few percent. Within a
+round A and B meet about the same load; the median of the rounds' ``B / A`` is the figure. Each arm's accepted
+false and true closures are reported, so a faster B that decides differently shows it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+
+from backend import catalogue
+from backend.session import Session, SessionConfig
+from backend.validation import parse_factors
+from backend.verification import ConsistencyConfig, ConsistencyVerifier
+
+
+def _session(name: str, overrides: dict) -> Session:
+    overrides = dict(overrides)
+    verifier = ConsistencyVerifier(ConsistencyConfig(**overrides.pop("verifier_config", {})))
+    return Session(name, config=SessionConfig(**overrides), verifier=verifier)
+
+
+def _arm(name: str, specs: list, overrides: dict) -> dict:
+    """One verifying stream: its wall and CPU seconds and the closures accepted at its end."""
+    session = _session(name, overrides)
+    start, cpu = time.perf_counter(), time.process_time()
+    for s in specs:
+        session.apply(s)
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    accepted = [r.spec.id for r in session.records if r.candidate is not None and r.status == "accepted"]
+    return {"stream_s": round(seconds, 3), "stream_cpu_s": round(cpu, 3),
+            "accepted_true": sum(map(is_true, accepted)), "accepted_false": sum(map(is_false, accepted))}
+
+
+def run(name: str, policy: str, outliers: float | int, seed: int, a: dict, b: dict, rounds: int = 3) -> dict:
+    graph = catalogue.load_graph(name)
+    batches, info = labelled_stream(graph, policy, outliers, seed)
+    specs = [parse_factors(batch.factors) for batch in batches]
+    done = [(_arm(name, specs, a), _arm(name, specs, b)) for _ in range(rounds)]
+    ratios = [round(rb["stream_s"] / ra["stream_s"], 3) for ra, rb in done]
+    cpu_ratios = [round(rb["stream_cpu_s"] / ra["stream_cpu_s"], 3) for ra, rb in done]
+    return {"dataset": name, "policy": policy, "outliers": outliers, "seed": seed,
+            "false_closures": info.false_closures, "a": a, "b": b, "rounds": [{"a": ra, "b": rb} for ra, rb in done],
+            "b_over_a": ratios, "median_b_over_a": statistics.median(ratios),
+            "cpu_b_over_a": cpu_ratios, "median_cpu_b_over_a": statistics.median(cpu_ratios)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", required=True, help="catalogue name or pose-graph file")
+    parser.add_argument("--policy", choices=POLICIES, default="random")
+    parser.add_argument("--outliers", type=parse_outliers, default=0.1)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--a", type=json.loads, default={}, help="configuration A's overrides (JSON)")
+    parser.add_argument("--b", type=json.loads, default={}, help="configuration B's overrides (JSON)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    row = run(args.dataset, args.policy, args.outliers, args.seed, args.a, args.b, args.rounds)
+    for k, (ra, rb) in enumerate((r["a"], r["b"]) for r in row["rounds"]):
+        print(f"round {k}: A {ra['stream_s']:.2f} s ({ra['accepted_false']} false, {ra['accepted_true']} true)  "
+              f"B {rb['stream_s']:.2f} s ({rb['accepted_false']} false, {rb['accepted_true']} true)  "
+              f"B/A {row['b_over_a'][k]:.3f}")
+    print(f"median B/A {row['median_b_over_a']:.3f} (CPU {row['median_cpu_b_over_a']:.3f})")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(row, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
