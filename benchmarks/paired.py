@@ -4,9 +4,9 @@
         --b '{"verifier_config": {"group_sample": 5}}' --rounds 3 --json out/p.json
 
 Each round streams the same labelled stream (``outliers.py``) through a session with configuration A, then one
-with B, and times ``Session.apply`` as ``verifier.py`` does. ``--a`` and ``--b`` are JSON overrides: top-level keys
-of :class:`~backend.session.SessionConfig`, and ``verifier_config`` for
-:class:`~backend.verification.ConsistencyConfig`. Both default to no override.
+with B, timed and refined as ``verifier.py`` times and refines its verifying stream (``timed_stream``). ``--a``
+and ``--b`` are JSON overrides: top-level keys of :class:`~backend.session.SessionConfig`, and
+``verifier_config`` for :class:`~backend.verification.ConsistencyConfig`. Both default to no override.
 
 Why paired: on a shared host the same stream's time moves by 10-25 % between runs minutes apart (manhattan's plain
 stream: 8.4 s and 10.6 s), so separate runs of ``verifier.py`` cannot tell a change of a few percent. Within a
@@ -20,14 +20,13 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+from verifier import timed_stream  # beside this script
 
 from backend import catalogue
 from backend.session import Session, SessionConfig
-from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
 
 
@@ -37,13 +36,10 @@ def _session(name: str, overrides: dict) -> Session:
     return Session(name, config=SessionConfig(**overrides), verifier=verifier)
 
 
-def _arm(name: str, specs: list, overrides: dict) -> dict:
+def _arm(name: str, batches: list, overrides: dict) -> dict:
     """One verifying stream: its wall and CPU seconds and the closures accepted at its end."""
     session = _session(name, overrides)
-    start, cpu = time.perf_counter(), time.process_time()
-    for s in specs:
-        session.apply(s)
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    seconds, cpu = timed_stream(batches, session)
     accepted = [r.spec.id for r in session.records if r.candidate is not None and r.status == "accepted"]
     return {"stream_s": round(seconds, 3), "stream_cpu_s": round(cpu, 3),
             "accepted_true": sum(map(is_true, accepted)), "accepted_false": sum(map(is_false, accepted))}
@@ -52,8 +48,7 @@ def _arm(name: str, specs: list, overrides: dict) -> dict:
 def run(name: str, policy: str, outliers: float | int, seed: int, a: dict, b: dict, rounds: int = 3) -> dict:
     graph = catalogue.load_graph(name)
     batches, info = labelled_stream(graph, policy, outliers, seed)
-    specs = [parse_factors(batch.factors) for batch in batches]
-    done = [(_arm(name, specs, a), _arm(name, specs, b)) for _ in range(rounds)]
+    done = [(_arm(name, batches, a), _arm(name, batches, b)) for _ in range(rounds)]
     ratios = [round(rb["stream_s"] / ra["stream_s"], 3) for ra, rb in done]
     cpu_ratios = [round(rb["stream_cpu_s"] / ra["stream_cpu_s"], 3) for ra, rb in done]
     return {"dataset": name, "policy": policy, "outliers": outliers, "seed": seed,

@@ -49,7 +49,7 @@ SWEEP_DATASETS = ("intel", "garage", "manhattan", "sphere2500", "w10000")
 _PLAIN_POSES: dict[str, dict[int, gtsam.Pose3]] = {}  # the outlier-free solution, per dataset
 
 
-def _stream(batches, session: Session) -> tuple[float, float]:
+def timed_stream(batches, session: Session) -> tuple[float, float]:
     """``(wall, cpu)`` seconds of ``Session.apply`` over the stream. The process's CPU time leaves out what a
     shared host's other jobs take from it. GTSAM's wheel runs the streams on one thread, so alone the two agree
     (intel's plain stream: 3.153 s wall, 3.145 s CPU)."""
@@ -103,10 +103,10 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
     plain_runs, runs = [], []  # (wall, cpu) seconds of each stream
     for _ in range(repeat):  # side by side: each verifying stream right after a plain one (a shared machine)
         plain = Session(name)
-        plain_runs.append(_stream(plain_stream, plain))
+        plain_runs.append(timed_stream(plain_stream, plain))
         _PLAIN_POSES.setdefault(name, _poses(plain, graph.indices))
         session = Session(name, verifier=ConsistencyVerifier(config))
-        runs.append(_stream(batches, session))
+        runs.append(timed_stream(batches, session))
     (plain_s, plain_cpu_s), (stream_s, stream_cpu_s) = (np.median(r, axis=0).tolist() for r in (plain_runs, runs))
     plain_poses = _PLAIN_POSES[name]
     if decisions is not None:
