@@ -1,5 +1,6 @@
 """Loading benchmarks/ scripts in tests: the folder is not a package, and its scripts import their neighbours by
-bare name (``from outliers import ...``), so each is registered in ``sys.modules`` under that name."""
+bare name (``from outliers import ...``), so each is registered in ``sys.modules`` under that name, neighbours
+included."""
 
 from __future__ import annotations
 
@@ -16,13 +17,18 @@ BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
 def load_benchmark(name: str):
-    """The module ``benchmarks/<name>.py``, loaded once."""
+    """The module ``benchmarks/<name>.py``, loaded once. Its top-level imports of neighbours find them as running
+    it from benchmarks/ does (the folder is on ``sys.path`` while it loads, not after)."""
     if name in sys.modules:
         return sys.modules[name]
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
-    spec.loader.exec_module(module)
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(BENCHMARKS))
     return module
 
 

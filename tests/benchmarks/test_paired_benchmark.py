@@ -8,9 +8,6 @@ import statistics
 
 from tests.benchmarks.helpers import load_benchmark, square_g2o
 
-load_benchmark("outliers")
-load_benchmark("report")
-load_benchmark("verifier")
 paired = load_benchmark("paired")
 
 

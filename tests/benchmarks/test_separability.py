@@ -11,8 +11,6 @@ from backend.io.graphs import Edge, PoseGraph, lift_planar_information
 from backend.replay import dataset_graph, initial_values
 from tests.benchmarks.helpers import load_benchmark
 
-load_benchmark("outliers")
-load_benchmark("report")
 sep = load_benchmark("separability")
 
 SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])  # rad, m

@@ -9,8 +9,6 @@ import pytest
 
 from tests.benchmarks.helpers import load_benchmark, square_g2o
 
-load_benchmark("outliers")
-load_benchmark("report")
 bench = load_benchmark("verifier")
 
 
