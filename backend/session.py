@@ -863,7 +863,6 @@ class Session:
         job.initial_error = current
         result = self.finish_refine(job)
         self.resolves.append(result)
-        self.verifier.resolved(result.installed)
         log.info("session %s: %s; solved again from dead reckoning: error %.4g -> %.4g (%s)", self.name, reason,
                  current, job.final_error, "kept" if result.installed else "not kept")
         return result

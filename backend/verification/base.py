@@ -89,7 +89,3 @@ class Verifier(ABC):
         Retracting closures that bent the map can leave the estimate in another basin of the factors that
         remain; the session keeps the new solution only where the graph's error is lower."""
         return None
-
-    def resolved(self, kept: bool) -> None:
-        """After the solve :meth:`resolve_reason` asked for: whether the session kept its solution."""
-        del kept  # a verifier that never asks has nothing to learn

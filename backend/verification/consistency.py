@@ -71,9 +71,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
 8. A solve from dead reckoning: retracting closures that bent the map can leave the estimate in another basin of
    the factors that remain, where iSAM2 stays. After retractions (at a full check, or at the review after a group
    is refuted), if the estimate strains some odometry factor beyond the retraction quantile, the verifier asks the
-   session (``resolve_reason``) to solve again from dead reckoning, at most once every ``resolve_every`` reviews
-   (twice as long after each solve not kept); the session keeps that solution only if the graph's error at least
-   halves there.
+   session (``resolve_reason``) to solve again from dead reckoning, at most once every ``resolve_every`` reviews;
+   the session keeps that solution only if the graph's error at least halves there.
 9. A batch test (``batch_check``, off by default): at full checks, clusters of confirmed groups (closures whose
    ends both lie near each other's) must not raise the least-squares minimum of the measurements without the
    provisional groups beyond the retraction quantile of their degrees of freedom. A false group at one rigid
@@ -350,9 +349,7 @@ class ConsistencyConfig(BaseModel):
     resolve_every: int = Field(default=50, ge=1, description="Reviews between two such requests at least (a solve "
                                "is a batch solve of the whole graph). Measured on garage local 500 %: without "
                                "it, 30 or more solves in the first 300 poses, and the stream did not end in 25 "
-                               "minutes. The wait doubles after each solve the session did not keep, and is "
-                               "back to this after one it kept: measured on w10000 random-group 50 %, 44 "
-                               "solves of which 5 were kept took as long as the rest of the stream.")
+                               "minutes.")
 
 
 def linear_quantile(ascending: Sequence[float], q: float) -> float:
@@ -549,7 +546,6 @@ class ConsistencyVerifier(Verifier):
         self._resolve: str | None = None  # what resolve_reason returns once
         self._restack = False  # restack every pose at the next review (the session may have solved again)
         self._asked_at: int | None = None  # review of the last request
-        self._unkept = 0  # solves not kept since the last one kept: the wait for the next request doubles with each
         self._collapsed = False  # σ0² fell by more than calibration_gap: fit-check every closure at the next review
         self.variance_factor = 1.0
 
@@ -563,7 +559,7 @@ class ConsistencyVerifier(Verifier):
     def restore_state(self, state: object) -> None:
         self.__dict__.update({"_sorted_window": None, "_stacked": None, "_status_changes": 0,  # type: ignore[arg-type]
                               "_confirmed": {}, "_confirmed_changes": 0, "_indirect": {}, "_reopened": set(),
-                              "_retractions": 0, "_strain_at": 0, "_unkept": 0,
+                              "_retractions": 0, "_strain_at": 0,
                               "_strain_next": False, "_resolve": None, "_restack": False, "_asked_at": None,
                               "_batch_tests": {}, "_batch_units": [], "_gate_rejected": set(),
                               "_regated_threshold": None, "_first_gates": [], "_tails": [], "_gate_p": self._strict[0],
@@ -713,7 +709,7 @@ class ConsistencyVerifier(Verifier):
         full = self._reviews % self.config.full_check_every == 0 or collapsed
         strain = self.config.resolve_strained and self._retractions != self._strain_at and (
             full or self._strain_next) and (
-            self._asked_at is None or self._reviews - self._asked_at >= self.config.resolve_every << self._unkept)
+            self._asked_at is None or self._reviews - self._asked_at >= self.config.resolve_every)
         if full or strain or self._restack:
             values = self._view.estimate()  # one solve for every pose, not one per pose
             self._stacked = pose_arrays(values)
@@ -747,9 +743,6 @@ class ConsistencyVerifier(Verifier):
         reason, self._resolve = self._resolve, None
         self._restack = self._restack or reason is not None  # the paths' covariances follow a new estimate
         return reason
-
-    def resolved(self, kept: bool) -> None:
-        self._unkept = 0 if kept else self._unkept + 1
 
     # ------------------------------------------------------------------------------------- estimate
     def _strain(self) -> str | None:

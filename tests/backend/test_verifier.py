@@ -1521,39 +1521,6 @@ def test_an_estimate_refuted_groups_left_in_another_basin_is_solved_again(shared
     assert session.error() <= 1.01 * session.graph().error(solved)
 
 
-def _requests(kept: bool | None) -> list[int]:
-    """Reviews at which a verifier whose estimate always strains its odometry asks for a solve from dead reckoning
-    (every review a full check, ``resolve_every`` 2), over the square walk's 60 poses. ``kept`` None: the session
-    solves and keeps the solution only where it helps (never here: the estimate is the solution); else scripted."""
-    verifier = ConsistencyVerifier(ConsistencyConfig(resolve_every=2, full_check_every=1))
-    verifier._retractions = 1  # a retraction the strain was not looked for after, for ever (_strain is scripted)
-    verifier._strain = lambda: "scripted strain"
-    asked: list[int] = []
-    session = Session("t", verifier=verifier)
-    if kept is not None:
-        session._resolve = lambda reason: verifier.resolved(kept)
-    reason_of = verifier.resolve_reason
-
-    def resolve_reason() -> str | None:
-        reason = reason_of()
-        asked.extend([verifier._reviews] if reason else [])
-        return reason
-
-    verifier.resolve_reason = resolve_reason
-    for b in outliers.labelled_stream(_graph(), "random", 0.0, 0)[0]:
-        session.apply(parse_factors(b.factors))
-    assert kept is not None or (session.resolves and not any(r.installed for r in session.resolves))
-    return asked
-
-
-def test_the_wait_for_another_solve_doubles_after_each_one_not_kept():
-    """w10000 random-group 50 % (measured): 44 solves from dead reckoning, 5 kept, took as long as the rest of the
-    stream. A solve the session keeps brings the wait back to ``resolve_every``."""
-    assert _requests(kept=None) == [1, 5, 13, 29]  # waits 4, 8, 16
-    assert _requests(kept=False) == [1, 5, 13, 29]
-    assert _requests(kept=True) == list(range(1, 60, 2))
-
-
 def test_least_squares_growth_of_one_closure_is_its_mahalanobis_distance_against_the_exact_marginal():
     """Adding one closure to a graph (odometry and true closures) raises its least-squares minimum by the
     closure's d² against GTSAM's exact joint marginal of its poses (to first order: a closure a few σ off); a
