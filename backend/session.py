@@ -175,6 +175,8 @@ class RefineResult:
     solve_s: float
     install_s: float
     replayed_updates: int
+    asked_for: str | None = None  # a solve from dead reckoning: why the verifier asked for it
+    after_batch: int | None = None  # ... and after which batch
 
 
 @dataclass(slots=True)
@@ -862,6 +864,7 @@ class Session:
             job.result = None  # no better than the estimate: kept as it is
         job.initial_error = current
         result = self.finish_refine(job)
+        result.asked_for, result.after_batch = reason, self._batches
         self.resolves.append(result)
         log.info("session %s: %s; solved again from dead reckoning: error %.4g -> %.4g (%s)", self.name, reason,
                  current, job.final_error, "kept" if result.installed else "not kept")

@@ -837,7 +837,7 @@ def test_a_solve_from_dead_reckoning_is_kept_only_where_it_lowers_the_error():
     assert_same_estimate(s, reference, 1e-6)
     again = s._resolve("asked again")  # the estimate is the solution already: nothing changes
     assert not again.installed and s.checkpoint_id == before + 1
-    assert [r.installed for r in s.resolves] == [True, False]
+    assert [(r.installed, r.asked_for) for r in s.resolves] == [(True, "test"), (False, "asked again")]
 
 
 def test_dead_reckoning_composes_each_chain_from_its_first_pose():

@@ -36,3 +36,22 @@ def test_decision_log_agrees_with_the_row(tmp_path):
 
     bench.run(str(graph_file), "random", 8, seed=1, decisions=log_file)  # a second row appends
     assert len(log_file.read_text().splitlines()) == 2 * len(log)
+
+
+def test_the_row_lists_each_solve_from_dead_reckoning(tmp_path, monkeypatch):
+    """``resolve_log``: a verifier that asks for a solve after its 12th review gets one, logged with its reason and
+    batch; the square's estimate is its solution already, so the session does not keep it."""
+    graph_file = tmp_path / "square.g2o"
+    square_g2o(graph_file)
+    asked = bench.ConsistencyVerifier.resolve_reason
+
+    def resolve_reason(self):
+        reason = asked(self)
+        return "asked in the test" if reason is None and self._reviews == 12 else reason
+
+    monkeypatch.setattr(bench.ConsistencyVerifier, "resolve_reason", resolve_reason)
+    row = bench.run(str(graph_file), "random", 8, seed=1)
+    assert row["resolves"] == len(row["resolve_log"]) == 1
+    (solve,) = row["resolve_log"]
+    assert solve["reason"] == "asked in the test" and solve["batch"] == 12
+    assert solve["kept"] is False and solve["solved_error"] >= 0.5 * solve["error"]
