@@ -30,3 +30,19 @@ def test_each_arm_runs_its_own_configuration_and_the_figure_is_the_median_of_the
     assert first["a"]["accepted_true"] > 0  # not vacuous: A accepted the square's closures
     # B gates at the median of χ²(6): it accepts fewer true closures than A, so the arms ran different verifiers
     assert first["b"]["accepted_true"] < first["a"]["accepted_true"]
+
+
+def test_interleaved_arms_decide_as_they_do_alone(tmp_path):
+    """``--interleave``: the two sessions take each batch in turn, and each decides as it does streamed alone (a
+    session's state is its own); every arm's time is its own applies'."""
+    graph_file = tmp_path / "square.g2o"
+    square_g2o(graph_file)
+    a, b = {}, {"verifier_config": {"gate_probability": 0.5}}
+    alone = paired.run(str(graph_file), "random", 8, 1, a, b, rounds=1)
+    mixed = paired.run(str(graph_file), "random", 8, 1, a, b, rounds=1, interleave=True)
+    assert mixed["interleaved"] and not alone["interleaved"]
+    for arm in ("a", "b"):
+        counts = {k: v for k, v in mixed["rounds"][0][arm].items() if k.startswith("accepted")}
+        assert counts == {k: v for k, v in alone["rounds"][0][arm].items() if k.startswith("accepted")}
+        assert mixed["rounds"][0][arm]["stream_s"] > 0
+    assert mixed["rounds"][0]["b"]["accepted_true"] < mixed["rounds"][0]["a"]["accepted_true"]
