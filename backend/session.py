@@ -63,6 +63,10 @@ NEWEST_LAST = 3
 #: the drops were 97-99.99 %; a drop of 9 % (manhattan local-group 500 %, pose 288) is the same basin, refined,
 #: and there re-seeding changed later decisions for the worse (59 -> 64 false closures, measured).
 RESOLVE_GAIN = 0.5
+#: A solve from dead reckoning is skipped while the graph's error is below this multiple of the error the last one
+#: reached, per active factor, times today's factors: it could not lower the error by RESOLVE_GAIN unless the minimum
+#: per factor fell by a quarter since (see Session._resolve).
+RESOLVE_EXPECTED = 1.5
 
 
 def _dead_reckoning(records: Sequence[FactorRecord], values: gtsam.Values) -> gtsam.Values:
@@ -177,6 +181,7 @@ class RefineResult:
     replayed_updates: int
     asked_for: str | None = None  # a solve from dead reckoning: why the verifier asked for it
     after_batch: int | None = None  # ... and after which batch
+    skipped: bool = False  # ... not run: the last solve's minimum said it could not gain enough
 
 
 @dataclass(slots=True)
@@ -221,6 +226,7 @@ class Session:
         self._estimate: gtsam.Values | None = None
         self._error_cache: tuple[gtsam.Values, float] | None = None  # (the estimate it was computed on, error)
         self.resolves: list[RefineResult] = []  # solves from dead reckoning the verifier asked for (this process)
+        self._minimum_per_factor: float | None = None  # the last such solve's error per active factor
         self.version = 0  # bumps on every change of the estimate
 
     # ------------------------------------------------------------------------------------ properties
@@ -855,11 +861,28 @@ class Session:
         closures that bent the map can leave the estimate in another basin of the factors that remain, where iSAM2
         and a solve from the estimate stay (measured on garage local 100 % at pose 1,331: error 5.09 at the
         estimate and after Levenberg-Marquardt from it; 0.53 from dead reckoning, as at the outlier-free
-        solution)."""
+        solution).
+
+        Not run while the error is below ``RESOLVE_EXPECTED`` times the last solve's minimum per active factor
+        times today's factors. The minimum moves slowly as a graph grows (w10000 random 50 %: 0.008-0.018 per
+        pose over its 15 solves), and a solve is kept only where it lowers the error by ``RESOLVE_GAIN``. Replayed
+        per batch on the resolve logs (seed 1) of w10000 random-group 50 % (44 solves, 5 kept), random 50 % (15, 6)
+        and garage local 500 % (13, 12), it skips 38, 5 and 1 solves, none of them one that was kept. A skipped
+        solve changes nothing: one not kept leaves the estimate as it was."""
         job = self.begin_refine()
         current = self.error()
+        expected = None if self._minimum_per_factor is None else self._minimum_per_factor * len(job.records)
+        if expected is not None and current < RESOLVE_EXPECTED * expected:
+            result = RefineResult(False, current, current, 0, 0.0, 0.0, 0, reason, self._batches, skipped=True)
+            self.resolves.append(result)
+            log.info("session %s: %s; not solved again: error %.4g is below %.3g x %.4g, the last solve's minimum "
+                     "per factor times %d factors", self.name, reason, current, RESOLVE_EXPECTED, expected,
+                     len(job.records))
+            return result
         job.initial = _dead_reckoning(job.records, job.initial)
         job.run()
+        if np.isfinite(job.final_error):
+            self._minimum_per_factor = job.final_error / max(len(job.records), 1)
         if job.result is not None and not job.final_error < current * (1 - RESOLVE_GAIN) - 1e-9:
             job.result = None  # no better than the estimate: kept as it is
         job.initial_error = current

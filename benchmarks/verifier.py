@@ -20,7 +20,8 @@ read ``time_ratio`` beside ``cpu_ratio``. ATE
 (SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution
 (then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
 ``resolve_log`` lists the solves from dead reckoning the verifier asked for: after which batch, its reason (the
-strain that prompted it), the graph's error before and at the solution, and whether the session kept it.
+strain that prompted it), the graph's error before and at the solution, whether the session kept it, and whether
+it skipped it (``Session._resolve``; ``resolves`` counts those run).
 Multi-hypothesis edges (City10000) are benchmarked by ``multi_hypothesis.py``.
 """
 
@@ -134,9 +135,12 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
         "variance_factor": session.verifier.variance_factor,
         "retractions": _retractions(session.decisions),
-        "resolves": len(session.resolves), "resolves_kept": sum(1 for r in session.resolves if r.installed),
+        "resolves": sum(1 for r in session.resolves if not r.skipped),
+        "resolves_kept": sum(1 for r in session.resolves if r.installed),
+        "resolves_skipped": sum(1 for r in session.resolves if r.skipped),
         "resolve_log": [{"batch": r.after_batch, "reason": r.asked_for, "error": r.initial_error,
-                         "solved_error": r.final_error, "kept": r.installed} for r in session.resolves],
+                         "solved_error": r.final_error, "kept": r.installed, "skipped": r.skipped}
+                        for r in session.resolves],
     }
 
 

@@ -853,3 +853,30 @@ def test_dead_reckoning_composes_each_chain_from_its_first_pose():
     for i in range(1, 7):
         expected = bent.atPose3(first).compose(truth[0].between(truth[i]))
         assert out.atPose3(s.codec.pose(PoseKey.parse(f"a/{i}"))).equals(expected, 1e-9)
+
+
+def test_a_solve_the_last_solves_minimum_says_cannot_gain_enough_is_skipped():
+    """A graph whose minimum is not zero (a loop closure 5σ off its odometry): after one solve from dead reckoning,
+    another asked for while the error is what that solve reached per factor is skipped; once the estimate is bent
+    again, far above it, the solve runs and is kept."""
+    s, truth = odometry_session(8, config=SessionConfig(relinearize_threshold=100.0))
+    offset = gtsam.Pose3(gtsam.Rot3(), np.array([0.25, 0.0, 0.0]))  # 5 sigma of the closure's 0.05
+    s.apply([loop("a/8", "a/0", truth[8].between(truth[0]).compose(offset), id="l0")])
+
+    def bend() -> None:
+        bent = gtsam.Values(s.estimate())
+        for k in list(bent.keys())[1:]:
+            bent.update(k, bent.atPose3(k).compose(gtsam.Pose3(gtsam.Rot3.Rz(0.7), np.array([0.5, -1.0, 0.2]))))
+        s._reseed(s._active_records(), bent)
+
+    bend()
+    first = s._resolve("bent")
+    minimum = s.error()
+    assert first.installed and not first.skipped and minimum > 0.5  # the closure's 5σ stay in the minimum
+    before = s.checkpoint_id
+    again = s._resolve("asked again at the minimum")
+    assert again.skipped and not again.installed and s.checkpoint_id == before and s.error() == minimum
+    bend()
+    assert s.error() > 10 * minimum
+    third = s._resolve("bent again")
+    assert third.installed and not third.skipped and s.error() == pytest.approx(minimum, rel=1e-6)
