@@ -869,16 +869,16 @@ class Session:
         per batch on the resolve logs (seed 1) of w10000 random-group 50 % (44 solves, 5 kept), random 50 % (15, 6)
         and garage local 500 % (13, 12), it skips 38, 5 and 1 solves, none of them one that was kept. A skipped
         solve changes nothing: one not kept leaves the estimate as it was."""
-        job = self.begin_refine()
         current = self.error()
-        expected = None if self._minimum_per_factor is None else self._minimum_per_factor * len(job.records)
-        if expected is not None and current < RESOLVE_EXPECTED * expected:
+        factors = len(self._active_records())
+        expected = None if self._minimum_per_factor is None else self._minimum_per_factor * factors
+        if expected is not None and current < RESOLVE_EXPECTED * expected:  # before the solve's snapshot
             result = RefineResult(False, current, current, 0, 0.0, 0.0, 0, reason, self._batches, skipped=True)
             self.resolves.append(result)
             log.info("session %s: %s; not solved again: error %.4g is below %.3g x %.4g, the last solve's minimum "
-                     "per factor times %d factors", self.name, reason, current, RESOLVE_EXPECTED, expected,
-                     len(job.records))
+                     "per factor times %d factors", self.name, reason, current, RESOLVE_EXPECTED, expected, factors)
             return result
+        job = self.begin_refine()
         job.initial = _dead_reckoning(job.records, job.initial)
         job.run()
         if np.isfinite(job.final_error):
