@@ -27,15 +27,13 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
-from verifier import timed_stream  # beside this script
+from verifier import timed_stream, timed_streams  # beside this script
 
 from backend import catalogue
 from backend.session import Session, SessionConfig
-from backend.validation import parse_factors
 from backend.verification import ConsistencyConfig, ConsistencyVerifier
 
 
@@ -57,27 +55,9 @@ def _alone(name: str, batches: list, overrides: dict) -> dict:
     return _arm(session, *timed_stream(batches, session))
 
 
-def interleaved_streams(batches, sessions: list[Session]) -> list[tuple[float, float]]:
-    """``(wall, cpu)`` seconds of each session's ``Session.apply``, the sessions taking each batch in turn (the order
-    reversed every batch); each is refined once at the end, as :func:`timed_stream` refines."""
-    specs = [parse_factors(b.factors) for b in batches]
-    spent = [[0.0, 0.0] for _ in sessions]
-    order = list(range(len(sessions)))
-    for spec in specs:
-        for i in order:
-            start, cpu = time.perf_counter(), time.process_time()
-            sessions[i].apply(spec)
-            spent[i][0] += time.perf_counter() - start
-            spent[i][1] += time.process_time() - cpu
-        order.reverse()
-    for session in sessions:
-        session.refine()
-    return [(wall, cpu) for wall, cpu in spent]
-
-
 def _interleaved(name: str, batches: list, a: dict, b: dict) -> tuple[dict, dict]:
     sessions = [_session(name, a), _session(name, b)]
-    times = interleaved_streams(batches, sessions)
+    times = timed_streams(batches, sessions)
     return _arm(sessions[0], *times[0]), _arm(sessions[1], *times[1])
 
 

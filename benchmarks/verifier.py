@@ -56,13 +56,25 @@ def timed_stream(batches, session: Session) -> tuple[float, float]:
     """``(wall, cpu)`` seconds of ``Session.apply`` over the stream. The process's CPU time leaves out what a
     shared host's other jobs take from it. GTSAM's wheel runs the streams on one thread, so alone the two agree
     (intel's plain stream: 3.153 s wall, 3.145 s CPU)."""
+    return timed_streams(batches, [session])[0]
+
+
+def timed_streams(batches, sessions: list[Session]) -> list[tuple[float, float]]:
+    """:func:`timed_stream` of each session, the sessions taking each batch in turn (the order reversed every
+    batch; ``paired.py --interleave``); each is refined once at the end."""
     specs = [parse_factors(b.factors) for b in batches]
-    start, cpu = time.perf_counter(), time.process_time()
-    for s in specs:
-        session.apply(s)
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
-    session.refine()
-    return seconds, cpu
+    spent = [[0.0, 0.0] for _ in sessions]
+    order = list(range(len(sessions)))
+    for spec in specs:
+        for i in order:
+            start, cpu = time.perf_counter(), time.process_time()
+            sessions[i].apply(spec)
+            spent[i][0] += time.perf_counter() - start
+            spent[i][1] += time.process_time() - cpu
+        order.reverse()
+    for session in sessions:
+        session.refine()
+    return [(wall, cpu) for wall, cpu in spent]
 
 
 def _poses(session: Session, indices: list[int]) -> dict[int, gtsam.Pose3]:
