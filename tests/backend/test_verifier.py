@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from types import SimpleNamespace
 
 import gtsam
@@ -767,9 +768,13 @@ def test_session_config_chooses_the_verifier_and_a_checkpoint_restores_it_exactl
             s.apply(parse_factors(b.factors))
         if k == 47:  # mid-stream, with pending candidates (not yet calibrated: 20 closures in all)
             whole.checkpoint()
-            restored.checkpoint()
-            restored = Session.from_state(restored.export_state())
+            # saved as the worker saves it: pickled once the seed is in place, before the review that follows
+            # (from_state runs that review again)
+            saved: list[bytes] = []
+            restored.checkpoint(on_installed=lambda s=restored, out=saved: out.append(pickle.dumps(s.export_state())))
+            restored = Session.from_state(pickle.loads(saved[0]))
             assert restored.verifier.variance_factor == whole.verifier.variance_factor
+            assert restored.verifier._reviews == whole.verifier._reviews
     assert [d[:-1] for d in map(_astuple, whole.decisions)] == [d[:-1] for d in map(_astuple, restored.decisions)]
     assert _status(whole) == _status(restored)
     for i in (0, 30, 59):
