@@ -549,7 +549,10 @@ class Session:
 
     @classmethod
     def from_state(cls, state: dict, verifier: Verifier | None = None) -> Session:
-        """The session :meth:`export_state` described, with an identical iSAM2."""
+        """The session :meth:`export_state` described, with an identical iSAM2. It runs the verifier's review
+        that followed the checkpoint, so the state must be exported before that review: in
+        :meth:`checkpoint`'s ``on_installed``, as the worker does (exported after ``checkpoint()`` returns, the
+        restored verifier is one review ahead of the live one)."""
         session = cls(state["name"], SessionConfig(**state["config"]), verifier)
         session._factorization = state["factorization"]
         for robot in state["robots"]:
