@@ -16,7 +16,9 @@ verifier, ``stream_s_no_verifier``) time ``Session.apply`` on parsed specs, each
 plain one (``--repeat N`` alternates N of each and reports medians; ``time_ratio`` is their ratio), and are
 refined once at the end (LM). ``stream_cpu_s``, ``stream_cpu_s_no_verifier`` and ``cpu_ratio`` are the same
 for the process's CPU time: on a shared host, other jobs stretch the wall time of the two streams unevenly, so
-read ``time_ratio`` beside ``cpu_ratio``. ATE
+read ``time_ratio`` beside ``cpu_ratio``. ``time_ratios`` lists each pair's ratio (verifying stream over the plain
+one right before it), the spread the median hides: on a quiet host, rows near 2x read 1.97 and 2.16 in two sweeps
+(manhattan local-group 100 %). ATE
 (SE(3)-aligned, m) is against ground truth where the catalogue has it, else the outlier-free batch LM solution
 (then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
 ``resolve_log`` lists the solves from dead reckoning the verifier asked for: after which batch, its reason (the
@@ -145,6 +147,7 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "time_ratio": round(stream_s / plain_s, 3),
         "stream_cpu_s": round(stream_cpu_s, 3), "stream_cpu_s_no_verifier": round(plain_cpu_s, 3),
         "cpu_ratio": round(stream_cpu_s / plain_cpu_s, 3),
+        "time_ratios": [round(v / p, 3) for (p, _), (v, _) in zip(plain_runs, runs, strict=True)],
         "variance_factor": session.verifier.variance_factor,
         "retractions": _retractions(session.decisions),
         "resolves": sum(1 for r in session.resolves if not r.skipped),

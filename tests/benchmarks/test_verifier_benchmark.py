@@ -38,6 +38,16 @@ def test_decision_log_agrees_with_the_row(tmp_path):
     assert len(log_file.read_text().splitlines()) == 2 * len(log)
 
 
+def test_the_row_lists_each_pair_of_streams_ratio(tmp_path):
+    """With ``repeat`` pairs of streams, ``time_ratio`` is the ratio of the medians and ``time_ratios`` each pair's
+    own ratio, in the order run."""
+    graph_file = tmp_path / "square.g2o"
+    square_g2o(graph_file)
+    row = bench.run(str(graph_file), "random", 8, seed=1, repeat=3)
+    assert len(row["time_ratios"]) == 3 and all(r > 0 for r in row["time_ratios"])
+    assert min(row["time_ratios"]) <= row["time_ratio"] * 1.01 and row["time_ratio"] <= max(row["time_ratios"]) * 1.01
+
+
 def test_the_row_lists_each_solve_from_dead_reckoning(tmp_path, monkeypatch):
     """``resolve_log``: a verifier that asks for a solve after its 12th review gets one, logged with its reason and
     batch; the square's estimate is its solution already, so the session does not keep it."""
