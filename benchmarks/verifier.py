@@ -23,20 +23,27 @@ one right before it), the spread the median hides: on a quiet host, rows near 2x
 (then ``ate_outlier_free_m`` is ~1e-4 m, the plain stream's distance to batch LM, and "within 5 %" cannot hold).
 ``resolve_log`` lists the solves from dead reckoning the verifier asked for: after which batch, its reason (the
 strain that prompted it), the graph's error before and at the solution, whether the session kept it, and whether
-it skipped it (``Session._resolve``; ``resolves`` counts those run).
+it skipped it (``Session._resolve``; ``resolves`` counts those run). ``decision_hash`` names the verifying
+stream's decision log (:func:`decision_hash`: the same hash, the same decisions), and ``environment`` the packages
+and CPU the floats depend on (:func:`environment`): a row with thousands of retractions can decide otherwise on
+another machine.
 Multi-hypothesis edges (City10000) are benchmarked by ``multi_hypothesis.py``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import platform
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import gtsam
 import numpy as np
+import scipy
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
 from report import markdown_table  # beside this script (benchmarks/ is not a package)
 
@@ -156,7 +163,43 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0,
         "resolve_log": [{"batch": r.after_batch, "reason": r.asked_for, "error": r.initial_error,
                          "solved_error": r.final_error, "kept": r.installed, "skipped": r.skipped}
                         for r in session.resolves],
+        "decision_hash": decision_hash(session),
+        "environment": environment(),
     }
+
+
+def decision_hash(session: Session) -> str:
+    """The first 12 hex digits of a SHA-1 over the decision log (each decision's id, status, batch and reason): two
+    runs that decide alike, to the printed d², have the same hash."""
+    text = "\n".join(f"{d.id}\t{d.status}\t{d.batch}\t{d.reason}" for d in session.decisions)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def environment() -> dict:
+    """What a row's floats depend on besides the code: the packages, and the CPU (numpy's OpenBLAS picks its
+    kernels by it at run time). Measured: garage local 500 % (seed 1) decided otherwise on an AVX-512 Xeon with
+    numpy 2.4.6 than in an older run of the same code (3,616 retractions against 3,851), while intel's and
+    manhattan's rows decided alike."""
+    blas = np.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {})
+    return {"python": platform.python_version(), "gtsam": metadata.version("gtsam"), "numpy": np.__version__,
+            "scipy": scipy.__version__, "blas": f"{blas.get('name', '?')} {blas.get('version', '?')}", "cpu": _cpu()}
+
+
+def _cpu() -> str:
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    fields: dict[str, str] = {}
+    for line in info.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep and fields:  # the first processor's block ends at a blank line
+            break
+        if sep:
+            fields.setdefault(key.strip(), value.strip())
+    flags = set(fields.get("flags", "").split())
+    return fields.get("model name", platform.machine()) + (
+        ", avx512f" if "avx512f" in flags else ", avx2" if "avx2" in flags else "")
 
 
 def _retractions(decisions) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from tests.benchmarks.helpers import load_benchmark, square_g2o
@@ -65,3 +66,15 @@ def test_the_row_lists_each_solve_from_dead_reckoning(tmp_path, monkeypatch):
     (solve,) = row["resolve_log"]
     assert solve["reason"] == "asked in the test" and solve["batch"] == 12
     assert solve["kept"] is False and solve["solved_error"] >= 0.5 * solve["error"]
+
+
+def test_the_row_names_its_decisions_and_its_environment(tmp_path):
+    """Two runs of one row have the same decision hash and another seed another; the row names the packages and
+    the CPU its floats depend on."""
+    graph_file = tmp_path / "square.g2o"
+    square_g2o(graph_file)
+    a, b, c = (bench.run(str(graph_file), "random", 8, seed=seed) for seed in (1, 1, 2))
+    assert a["decision_hash"] == b["decision_hash"] != c["decision_hash"]
+    assert len(a["decision_hash"]) == 12
+    env = a["environment"]
+    assert env["numpy"] == np.__version__ and env["gtsam"].startswith("4.") and env["cpu"] and env["blas"]
