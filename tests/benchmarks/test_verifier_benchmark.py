@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from tests.benchmarks.helpers import load_benchmark, square_g2o
 
@@ -32,8 +31,10 @@ def test_decision_log_agrees_with_the_row(tmp_path):
     # the process's CPU time of each stream: about its wall time on one thread (a threaded GTSAM build may use more)
     for kind in ("stream_cpu_s", "stream_cpu_s_no_verifier"):
         assert 0 < row[kind] <= 4 * row[kind.replace("_cpu", "")] + 0.05, row
-    # the ratio of the unrounded times (rounded to the millisecond in the row)
-    assert row["cpu_ratio"] == pytest.approx(row["stream_cpu_s"] / row["stream_cpu_s_no_verifier"], rel=0.05)
+    # the ratio of the unrounded times: within what rounding each time to the millisecond (and the ratio to three
+    # decimals) allows (the plain stream on the square takes a few ms, where a fixed 5 % did not hold)
+    a, b = row["stream_cpu_s"], row["stream_cpu_s_no_verifier"]
+    assert (a - 5e-4) / (b + 5e-4) - 5e-4 <= row["cpu_ratio"] <= (a + 5e-4) / max(b - 5e-4, 1e-9) + 5e-4, row
 
     bench.run(str(graph_file), "random", 8, seed=1, decisions=log_file)  # a second row appends
     assert len(log_file.read_text().splitlines()) == 2 * len(log)
