@@ -1,0 +1,163 @@
+"""Where a verifying stream's time goes, beside the plain stream's: what the bar (``verifier.py``'s ``time_ratio``)
+has to absorb.
+
+    python benchmarks/time_split.py --dataset manhattan --policy random --outliers 10% --seed 1 --json out/split.json
+
+Streams the plain stream (no outliers, the default verifier) and then the verifying one (``verifier.py``'s
+labelled stream through the consistency verifier), each timed as ``verifier.py`` times it (``timed_stream``), and
+splits each stream's wall time by what ran:
+
+- ``batch updates``: iSAM2 updates that bring new poses (a batch), ``review updates``: those without (a review's
+  closures, a retraction), ``relinearising updates``: settling (``Session._relinearize``);
+- ``re-seeds``: a fresh smoother after GTSAM failed, its Levenberg-Marquardt solve included;
+- ``estimate reads``: ``latest_pose``, ``pose_estimate``, ``pose`` and ``estimate``; the first read after an
+  update pays the back-substitution that update left (iSAM2 solves lazily);
+- ``marginals``: the marginal and joint marginal covariances a verifier asks for;
+- ``the rest``: everything else, i.e. the verifier's and the session's own Python (validation, decide, review).
+
+``garbage collection`` is reported beside them (it falls inside the other parts), and the batch solve each stream
+ends with (``refine_s``), which ``timed_stream`` leaves out of the stream's time, apart. Each part is timed around the
+outermost call only (a re-seed's own update is the re-seed's). Measured on manhattan random 10 % (seed 1, beside
+two other jobs): iSAM2's updates and re-seeds took 8.1 s of the plain stream's 11.8 and 8.8 s of the verifying
+stream's 20.4 (4.5 s of them its 1,201 review updates), the reads 3.0 and 3.4 s, and the rest 0.6 and 8.3 s: the
+time the bar has to absorb is the verifier's own. The wrappers cost a few per cent: read the parts against each
+other, and the times of record in ``verifier.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from outliers import POLICIES, labelled_stream, parse_outliers  # beside this script
+from verifier import timed_stream  # beside this script
+
+from backend import catalogue
+from backend.records import Update
+from backend.replay import graph_stream
+from backend.session import Session
+from backend.verification import ConsistencyVerifier
+
+READS = ("latest_pose", "pose_estimate", "pose", "estimate")
+MARGINALS = ("marginal_covariance", "pose_marginal_covariance", "joint_marginal_covariance")
+PARTS = ("batch updates", "review updates", "relinearising updates", "re-seeds", "estimate reads", "marginals")
+REFINE = "refine at the end"  # outside the stream's time
+
+
+class Split:
+    """Seconds and calls per part of one stream; a part is charged only for the outermost call being timed."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys((*PARTS, REFINE), 0.0)
+        self.calls = dict.fromkeys((*PARTS, REFINE), 0)
+        self.gc_s = 0.0
+        self._depth = 0
+
+    def timed(self, method: Callable, part: Callable[..., str] | str) -> Callable:
+        def wrapper(*args, **kwargs):
+            if self._depth:
+                return method(*args, **kwargs)
+            name = part(*args, **kwargs) if callable(part) else part
+            self._depth += 1
+            start = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                self.seconds[name] += time.perf_counter() - start
+                self.calls[name] += 1
+                self._depth -= 1
+        return wrapper
+
+    def row(self, wall_s: float) -> dict:
+        parts = {name: {"s": round(self.seconds[name], 3), "calls": self.calls[name]} for name in PARTS}
+        inside = sum(self.seconds[name] for name in PARTS)
+        return {"stream_s": round(wall_s, 3), "parts": parts, "rest_s": round(wall_s - inside, 3),
+                "gc_s": round(self.gc_s, 3), "refine_s": round(self.seconds[REFINE], 3)}
+
+
+def _update_kind(session: Session, update: Update, constrained=None) -> str:
+    del session, constrained
+    if update.relinearize:
+        return "relinearising updates"
+    return "review updates" if update.values.empty() else "batch updates"
+
+
+@contextmanager
+def splitting() -> Iterator[Split]:
+    """Times the parts of every ``Session`` while the block runs, and restores the class after."""
+    split = Split()
+    patched = {"_isam_update": _update_kind, "_reseed": "re-seeds", "refine": REFINE,
+               **dict.fromkeys(READS, "estimate reads"), **dict.fromkeys(MARGINALS, "marginals")}
+    originals = {name: getattr(Session, name) for name in patched}
+    started: list[float] = []
+
+    def collected(phase: str, info: dict) -> None:
+        del info
+        if phase == "start":
+            started.append(time.perf_counter())
+        elif started:
+            split.gc_s += time.perf_counter() - started.pop()
+
+    for name, part in patched.items():
+        setattr(Session, name, split.timed(originals[name], part))
+    gc.callbacks.append(collected)
+    try:
+        yield split
+    finally:
+        gc.callbacks.remove(collected)
+        for name, method in originals.items():
+            setattr(Session, name, method)
+
+
+def run(name: str, policy: str, outliers: float | int, seed: int = 0) -> dict:
+    graph = catalogue.load_graph(name)
+    batches, info = labelled_stream(graph, policy, outliers, seed)
+    out = {"dataset": name, "policy": policy, "outliers": outliers, "seed": seed, "batches": len(batches),
+           "false_closures": info.false_closures}
+    for stream, stream_batches, make in (
+            ("plain", list(graph_stream(graph)), lambda: Session(name)),
+            ("verifying", batches, lambda: Session(name, verifier=ConsistencyVerifier()))):
+        session = make()
+        with splitting() as split:
+            wall_s, _ = timed_stream(stream_batches, session)
+        out[stream] = split.row(wall_s)
+    return out
+
+
+def table(row: dict) -> str:
+    lines = ["| part | plain stream | verifying stream |", "|---|---|---|"]
+    for part in PARTS:
+        cells = [f"{row[s]['parts'][part]['s']:.2f} s ({row[s]['parts'][part]['calls']:,})"
+                 for s in ("plain", "verifying")]
+        lines.append(f"| {part} | {cells[0]} | {cells[1]} |")
+    lines.append(f"| the rest | {row['plain']['rest_s']:.2f} s | {row['verifying']['rest_s']:.2f} s |")
+    lines.append(f"| the whole stream | {row['plain']['stream_s']:.2f} s | {row['verifying']['stream_s']:.2f} s |")
+    lines.append(f"| (garbage collection, within the above) | {row['plain']['gc_s']:.2f} s | "
+                 f"{row['verifying']['gc_s']:.2f} s |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", required=True, help="catalogue name or pose-graph file")
+    parser.add_argument("--policy", choices=POLICIES, default="random")
+    parser.add_argument("--outliers", type=parse_outliers, default=0.1)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    row = run(args.dataset, args.policy, args.outliers, args.seed)
+    print(table(row))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(row, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
