@@ -36,6 +36,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from outliers import POLICIES, labelled_stream, parse_outliers  # beside this script
+from report import markdown_table  # beside this script
 from verifier import timed_stream  # beside this script
 
 from backend import catalogue
@@ -131,16 +132,17 @@ def run(name: str, policy: str, outliers: float | int, seed: int = 0) -> dict:
 
 
 def table(row: dict) -> str:
-    lines = ["| part | plain stream | verifying stream |", "|---|---|---|"]
-    for part in PARTS:
-        cells = [f"{row[s]['parts'][part]['s']:.2f} s ({row[s]['parts'][part]['calls']:,})"
-                 for s in ("plain", "verifying")]
-        lines.append(f"| {part} | {cells[0]} | {cells[1]} |")
-    lines.append(f"| the rest | {row['plain']['rest_s']:.2f} s | {row['verifying']['rest_s']:.2f} s |")
-    lines.append(f"| the whole stream | {row['plain']['stream_s']:.2f} s | {row['verifying']['stream_s']:.2f} s |")
-    lines.append(f"| (garbage collection, within the above) | {row['plain']['gc_s']:.2f} s | "
-                 f"{row['verifying']['gc_s']:.2f} s |")
-    return "\n".join(lines)
+    streams = ("plain", "verifying")
+
+    def line(part: str, cells: list[str]) -> dict:
+        return {"part": part, "plain stream": cells[0], "verifying stream": cells[1]}
+
+    rows = [line(part, [f"{row[s]['parts'][part]['s']:.2f} s ({row[s]['parts'][part]['calls']:,})" for s in streams])
+            for part in PARTS]
+    rows.append(line("the rest", [f"{row[s]['rest_s']:.2f} s" for s in streams]))
+    rows.append(line("the whole stream", [f"{row[s]['stream_s']:.2f} s" for s in streams]))
+    rows.append(line("(garbage collection, within the above)", [f"{row[s]['gc_s']:.2f} s" for s in streams]))
+    return markdown_table(rows, ["part", "plain stream", "verifying stream"])
 
 
 def main(argv: list[str] | None = None) -> int:
