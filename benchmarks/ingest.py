@@ -23,7 +23,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from report import markdown_table  # beside this script (benchmarks/ is not a package)
+from report import markdown_table, write_json  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
 from backend.conventions import PoseKey
@@ -200,8 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+        write_json(args.json, rows[0] if len(rows) == 1 else rows)
     print(table(rows))
     if args.http:
         print(table(rows, HTTP_COLUMNS))

@@ -25,7 +25,6 @@ every trial, each its own robot anchored at its first POSI point), and prints th
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import tempfile
@@ -33,7 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from report import markdown_table
+from report import markdown_table, write_json
 
 from backend.catalogue import PROJECT_ROOT, shared_datasets_root
 from frontends.base import ServiceLink
@@ -273,10 +272,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{scale_rows[1]['match_ms_p50'] / scale_rows[0]['match_ms_p50']:.2f}")
     print(f"plot: {args.out / f'trial{args.trial}.png'}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2))
+        write_json(args.json, rows)
         if scale_rows:
-            args.json.with_name(args.json.stem + "_scaling.json").write_text(json.dumps(scale_rows, indent=2))
+            write_json(args.json.with_name(args.json.stem + "_scaling.json"), scale_rows)
     return 0
 
 

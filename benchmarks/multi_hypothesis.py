@@ -21,6 +21,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+from report import write_json  # beside this script
 
 from backend.conventions import PoseKey
 from backend.replay import wire_pose
@@ -124,8 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args.poses)
     print(json.dumps(result))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     return 0
 
 

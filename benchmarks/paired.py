@@ -30,6 +30,7 @@ import sys
 from pathlib import Path
 
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+from report import write_json  # beside this script
 from verifier import timed_stream, timed_streams  # beside this script
 
 from backend import catalogue
@@ -94,8 +95,7 @@ def main(argv: list[str] | None = None) -> int:
               f"B/A {row['b_over_a'][k]:.3f}")
     print(f"median B/A {row['median_b_over_a']:.3f} (CPU {row['median_cpu_b_over_a']:.3f})")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(row, indent=2))
+        write_json(args.json, row)
     return 0
 
 

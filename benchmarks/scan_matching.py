@@ -18,11 +18,10 @@ the final refinement); ``log_duration_s`` the log's first to last scan.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
-from report import markdown_table
+from report import markdown_table, write_json
 
 from backend.catalogue import entry, resolve
 from frontends.client import PosegraphClient
@@ -65,8 +64,7 @@ def main() -> None:
     print(f"map: {replay.map_png}; loop-closure search {replay.report.extra['loop_search_s']:.1f} s, "
           f"refine {replay.refine_s:.1f} s, ICP failures {replay.report.extra['icp_failures']}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(row, indent=2), encoding="utf-8")
+        write_json(args.json, row)
 
 
 if __name__ == "__main__":

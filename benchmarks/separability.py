@@ -29,7 +29,6 @@ closure admitted (the share of true dÂ²_loo strictly below the smallest false dÂ
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -40,7 +39,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from outliers import POLICIES, FalseClosure, _true_closures, inject, parse_outliers  # beside this script
-from report import markdown_table  # beside this script (benchmarks/ is not a package)
+from report import markdown_table, write_json  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
 from backend.io.graphs import Edge, PoseGraph
@@ -248,8 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args.dataset, args.policy, args.outliers, args.seed)
     print(_summary(result))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_json_safe(result), indent=2))
+        write_json(args.json, _json_safe(result))
     return 0
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -36,7 +35,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from outliers import POLICIES, labelled_stream, parse_outliers  # beside this script
-from report import markdown_table  # beside this script
+from report import markdown_table, write_json  # beside this script
 from verifier import timed_stream  # beside this script
 
 from backend import catalogue
@@ -156,8 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     row = run(args.dataset, args.policy, args.outliers, args.seed)
     print(table(row))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(row, indent=2))
+        write_json(args.json, row)
     return 0
 
 

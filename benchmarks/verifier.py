@@ -45,7 +45,7 @@ import gtsam
 import numpy as np
 import scipy
 from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
-from report import markdown_table  # beside this script (benchmarks/ is not a package)
+from report import markdown_table, write_json  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
 from backend.conventions import PoseKey
@@ -248,8 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run(d, p, x, args.seed, config, args.repeat, args.decisions))
         print(json.dumps(rows[-1]), flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+        write_json(args.json, rows[0] if len(rows) == 1 else rows)
     print(table(rows))
     return 0
 

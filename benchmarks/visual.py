@@ -30,7 +30,6 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: set before numpy/faiss start their pools
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -42,7 +41,7 @@ import numpy as np  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from report import markdown_table  # noqa: E402
+from report import markdown_table, write_json  # noqa: E402
 
 from backend.catalogue import shared_datasets_root  # noqa: E402
 from backend.evaluation import ate  # noqa: E402
@@ -347,8 +346,7 @@ def main() -> None:
             columns = [c for c in rows[0] if not isinstance(rows[0][c], list | dict) and c not in skip]
             print(f"\n## {part}\n" + markdown_table(rows, columns))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(group_parts(results, config), indent=1))
+        write_json(args.json, group_parts(results, config), indent=1)
 
 
 if __name__ == "__main__":
