@@ -10,6 +10,7 @@ splits each stream's wall time by what ran:
 - ``batch updates``: iSAM2 updates that bring new poses (a batch), ``review updates``: those without (a review's
   closures, a retraction), ``relinearising updates``: settling (``Session._relinearize``);
 - ``re-seeds``: a fresh smoother after GTSAM failed, its Levenberg-Marquardt solve included;
+- ``solves from dead reckoning``: those a verifier asks for (``Session._resolve``), the solve and its install;
 - ``estimate reads``: ``latest_pose``, ``pose_estimate``, ``pose`` and ``estimate``; the first read after an
   update pays the back-substitution that update left (iSAM2 solves lazily);
 - ``marginals``: the marginal and joint marginal covariances a verifier asks for;
@@ -46,7 +47,8 @@ from backend.verification import ConsistencyVerifier
 
 READS = ("latest_pose", "pose_estimate", "pose", "estimate")
 MARGINALS = ("marginal_covariance", "pose_marginal_covariance", "joint_marginal_covariance")
-PARTS = ("batch updates", "review updates", "relinearising updates", "re-seeds", "estimate reads", "marginals")
+PARTS = ("batch updates", "review updates", "relinearising updates", "re-seeds", "solves from dead reckoning",
+         "estimate reads", "marginals")
 REFINE = "refine at the end"  # outside the stream's time
 
 
@@ -92,7 +94,8 @@ def _update_kind(session: Session, update: Update, constrained=None) -> str:
 def splitting() -> Iterator[Split]:
     """Times the parts of every ``Session`` while the block runs, and restores the class after."""
     split = Split()
-    patched = {"_isam_update": _update_kind, "_reseed": "re-seeds", "refine": REFINE,
+    patched = {"_isam_update": _update_kind, "_reseed": "re-seeds", "_resolve": "solves from dead reckoning",
+               "refine": REFINE,
                **dict.fromkeys(READS, "estimate reads"), **dict.fromkeys(MARGINALS, "marginals")}
     originals = {name: getattr(Session, name) for name in patched}
     started: list[float] = []

@@ -11,7 +11,8 @@ bench = load_benchmark("time_split")
 def test_the_parts_of_each_stream_add_up_to_its_time(tmp_path):
     graph_file = tmp_path / "square.g2o"
     square_g2o(graph_file)
-    originals = {name: getattr(Session, name) for name in ("_isam_update", "_reseed", "refine", "pose_estimate")}
+    wrapped = ("_isam_update", "_reseed", "_resolve", "refine", "pose_estimate")
+    originals = {name: getattr(Session, name) for name in wrapped}
     row = bench.run(str(graph_file), "random", 8, seed=1)
     assert {name: getattr(Session, name) for name in originals} == originals  # the class is restored
     for stream in ("plain", "verifying"):
