@@ -18,11 +18,12 @@ splits each stream's wall time by what ran:
 
 ``garbage collection`` is reported beside them (it falls inside the other parts), and the batch solve each stream
 ends with (``refine_s``), which ``timed_stream`` leaves out of the stream's time, apart. Each part is timed around the
-outermost call only (a re-seed's own update is the re-seed's). Measured on manhattan random 10 % (seed 1, beside
-two other jobs): iSAM2's updates and re-seeds took 8.1 s of the plain stream's 11.8 and 8.8 s of the verifying
-stream's 20.4 (4.5 s of them its 1,201 review updates), the reads 3.0 and 3.4 s, and the rest 0.6 and 8.3 s: the
-time the bar has to absorb is the verifier's own. The wrappers cost a few per cent: read the parts against each
-other, and the times of record in ``verifier.py``.
+outermost call only (a re-seed's own update is the re-seed's). Measured on manhattan random 10 % (seed 1, nothing
+else running): iSAM2's updates and re-seeds took 5.2 s of the plain stream's 7.7 and 6.1 s of the verifying
+stream's 14.7 (3.0 s of them its 1,200 review updates), the reads 1.9 and 2.5 s, and the rest 0.6 and 6.1 s: the
+time the bar has to absorb is the verifier's own. Beside other jobs the split moves (the plain stream took 11.8 s
+once, 7.9 s twelve minutes later). The wrappers cost a few per cent: read the parts against each other, and the
+times of record in ``verifier.py``.
 """
 
 from __future__ import annotations
