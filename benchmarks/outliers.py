@@ -23,6 +23,7 @@ pose, like every true one. This module is a benchmark tool (tests load it by pat
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, field
 
@@ -93,6 +94,16 @@ def parse_outliers(text: str) -> float | int:
     if text.endswith("%"):
         return float(text[:-1]) / 100
     return int(text) if text.isdigit() else float(text)
+
+
+def add_stream_arguments(parser: argparse.ArgumentParser, outliers: float = 0.1, seed: int = 1,
+                         dataset: str = "catalogue name or pose-graph file") -> None:
+    """A labelled stream's ``--dataset``, ``--policy``, ``--outliers`` (:func:`parse_outliers`) and ``--seed``, as
+    the benchmark scripts take them, with their defaults."""
+    parser.add_argument("--dataset", required=True, help=dataset)
+    parser.add_argument("--policy", choices=POLICIES, default="random")
+    parser.add_argument("--outliers", type=parse_outliers, default=outliers)
+    parser.add_argument("--seed", type=int, default=seed)
 
 
 def _random_rotation(rng: np.random.Generator, planar: bool) -> gtsam.Rot3:

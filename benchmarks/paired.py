@@ -29,7 +29,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from outliers import POLICIES, is_false, is_true, labelled_stream, parse_outliers  # beside this script
+from outliers import add_stream_arguments, is_false, is_true, labelled_stream  # beside this script
 from report import write_json  # beside this script
 from verifier import timed_stream, timed_streams  # beside this script
 
@@ -78,10 +78,7 @@ def run(name: str, policy: str, outliers: float | int, seed: int, a: dict, b: di
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset", required=True, help="catalogue name or pose-graph file")
-    parser.add_argument("--policy", choices=POLICIES, default="random")
-    parser.add_argument("--outliers", type=parse_outliers, default=0.1)
-    parser.add_argument("--seed", type=int, default=1)
+    add_stream_arguments(parser)
     parser.add_argument("--a", type=json.loads, default={}, help="configuration A's overrides (JSON)")
     parser.add_argument("--b", type=json.loads, default={}, help="configuration B's overrides (JSON)")
     parser.add_argument("--rounds", type=int, default=3)

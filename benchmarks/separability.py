@@ -38,7 +38,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from outliers import POLICIES, FalseClosure, _true_closures, inject, parse_outliers  # beside this script
+from outliers import FalseClosure, _true_closures, add_stream_arguments, inject  # beside this script
 from report import markdown_table, write_json  # beside this script (benchmarks/ is not a package)
 
 from backend import catalogue
@@ -238,10 +238,7 @@ def _summary(result: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset", required=True, help="catalogue name")
-    parser.add_argument("--policy", choices=POLICIES, default="random")
-    parser.add_argument("--outliers", type=parse_outliers, default=0.5)
-    parser.add_argument("--seed", type=int, default=0)
+    add_stream_arguments(parser, outliers=0.5, seed=0, dataset="catalogue name")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     result = run(args.dataset, args.policy, args.outliers, args.seed)

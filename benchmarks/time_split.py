@@ -36,7 +36,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from outliers import POLICIES, labelled_stream, parse_outliers  # beside this script
+from outliers import add_stream_arguments, labelled_stream  # beside this script
 from report import markdown_table, write_json  # beside this script
 from verifier import timed_stream  # beside this script
 
@@ -150,10 +150,7 @@ def table(row: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset", required=True, help="catalogue name or pose-graph file")
-    parser.add_argument("--policy", choices=POLICIES, default="random")
-    parser.add_argument("--outliers", type=parse_outliers, default=0.1)
-    parser.add_argument("--seed", type=int, default=1)
+    add_stream_arguments(parser)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     row = run(args.dataset, args.policy, args.outliers, args.seed)
