@@ -12,7 +12,8 @@ RUN python -m pip install --no-cache-dir --upgrade pip \
 FROM python:3.11-slim
 RUN useradd --create-home --uid 10001 posegraphd
 COPY --from=build /wheels /wheels
-RUN python -m pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
+RUN python -m pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels \
+ && python -c "from backend.verification import kernels; kernels.warm_up()"  # numba's machine code, cached in the image
 COPY datasets /app/datasets
 ENV POSEGRAPHD_CATALOGUE=/app/datasets/catalogue.toml \
     POSEGRAPHD_DATA_DIR=/data

@@ -126,11 +126,11 @@ from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2, norm
 
 from backend.factors.specs import RobustKernel
+from backend.verification import kernels
 from backend.verification.base import Candidate, Decision, SessionView, Status, Verifier
 from backend.verification.geometry import (
     PathCovariance,
     between_errors,
-    cycle_errors,
     lapack_solve,
     mahalanobis2,
     mahalanobis2_one,
@@ -380,21 +380,6 @@ def _between_error(T_a: gtsam.Pose3, T_b: gtsam.Pose3, z: gtsam.Pose3) -> tuple[
     return e, h, gtsam.Pose3.LogmapDerivative(e)
 
 
-def _peel(left: int, adj: list[int]) -> tuple[int, int]:
-    """One colour class of a greedy colouring of the positions set in ``left``, taken from the highest position
-    down: (its highest position, ``left`` without the class). Peeled one after the other, the classes' highest
-    positions descend, so the options from a position on hold a clique of at most as many vertices as there are
-    classes whose highest position is at or above it (Tomita's colouring bound)."""
-    top = left.bit_length() - 1
-    q = left
-    while q:
-        v = q.bit_length() - 1
-        q &= ~adj[v]
-        q ^= 1 << v
-        left ^= 1 << v
-    return top, left
-
-
 def _jacobian_a(h: gtsam.Pose3, H_b: np.ndarray) -> np.ndarray:
     return -H_b @ h.inverse().AdjointMap()
 
@@ -485,6 +470,7 @@ class ConsistencyVerifier(Verifier):
 
     def __init__(self, config: ConsistencyConfig | None = None) -> None:
         self.config = config or ConsistencyConfig()
+        kernels.warm_up()  # compiled here, not in the first batch that needs them
         self._strict = (self.config.gate_probability, self.config.retract_probability)
         self._clean = (self.config.clean_gate_probability, self.config.clean_retract_probability)
         self._clean_quantiles = tuple(float(chi2.ppf(p, 6)) for p in self._clean)  # (gate, retraction)
@@ -1466,15 +1452,10 @@ class ConsistencyVerifier(Verifier):
         member, and the pairwise test is uncalibrated, so true closures can join a false group (measured on garage
         local-group 10 %: a group of 24 true closures, d² ≤ 0.01, and 20 false ones, d² 620-820, with median
         0.004) and carry it: the median judges the group, every member must fit on its own."""
-        out = {}
         gate = self._stray_gate(strict)[0]
-        for i in members:
-            e = self._entries[i]
-            if e.status is Status.ACCEPTED:
-                d2 = self._cycle_d2(e, hidden)
-                if d2 is not None and d2 > gate:
-                    out[i] = d2
-        return out
+        live = [e for e in (self._entries[i] for i in members) if e.status is Status.ACCEPTED]
+        return {e.candidate.index: d2 for e, d2 in zip(live, self._cycles_d2(live, hidden), strict=True)
+                if d2 is not None and d2 > gate}
 
     def _refute_strays(self, since: int, members: list[int], strays: dict[int, float], dependents: list[int],
                        when: str, without: str, strict: bool = False) -> list[Decision]:
@@ -1638,9 +1619,13 @@ class ConsistencyVerifier(Verifier):
     def _group_d2(self, live: list[_Entry], hidden: list[int]) -> float | None:
         """Median d² of a group's closures against the measurements without ``hidden`` (None if no path): a group
         is judged by its median, so an even sample of ``group_sample`` of them will do."""
-        d2s = [d2 for d2 in (self._cycle_d2(e, hidden) for e in _spread(live, self.config.group_sample))
-               if d2 is not None]
+        d2s = [d2 for d2 in self._cycles_d2(_spread(live, self.config.group_sample), hidden) if d2 is not None]
         return float(np.median(d2s)) if d2s else None
+
+    def _cycles_d2(self, entries: list[_Entry], without: list[int]) -> list[float | None]:
+        """:meth:`_cycle_d2` of each of ``entries``, the graph without ``without`` looked up once."""
+        found = self._paths.measured_many([(e.candidate.key_from, e.candidate.key_to) for e in entries], without)
+        return [None if f is None else self._measured_d2(e, *f) for e, f in zip(entries, found, strict=True)]
 
     def _cycle_d2(self, entry: _Entry, without: list[int]) -> float | None:
         c = entry.candidate
@@ -1691,16 +1676,39 @@ class ConsistencyVerifier(Verifier):
         the χ² gate, with the covariance of both measurements (the estimate's own uncertainty along the cycle is
         neglected: for competing hypotheses of one edge it is zero). Not calibrated: neglecting that uncertainty
         makes the test strict already. Right perturbations of z_i and z_j are moved to the cycle's right end.
-        The poses are composed pair by pair in GTSAM, or, from ``STACKED_PAIRS`` pairs on, stacked in numpy
-        for the whole call (d² the same to 4e-12 relative at poses 1 m apart, 2e-10 at 1 km); the covariances and
-        the solves are stacked."""
-        if len(pairs) < STACKED_PAIRS:
-            return _cycles_d2(*self._composed_cycles(pairs))
-        return np.concatenate([_cycles_d2(*self._stacked_cycles(pairs[k:k + STACKED_CHUNK]))  # every chunk alike
-                               for k in range(0, len(pairs), STACKED_CHUNK)])  # (a pool's first may hold 36,000)
+        Each pose and each candidate is gathered once (a pool's pairs share them) and the cycles are tested in a
+        compiled loop (:func:`kernels.pairs_d2`: composed pair by pair in GTSAM, a pair took 16.5 µs on manhattan
+        random 10 %), but those near a half turn, which GTSAM composes."""
+        if not pairs:
+            return np.zeros(0)
+        rows: dict[int, int] = {}  # candidate index -> its row in Z and R (dicts: np.unique costs 60 µs a call)
+        cands: list[Candidate] = []
+        i = np.empty(len(pairs), dtype=np.int64)
+        j = np.empty(len(pairs), dtype=np.int64)
+        for k, (a, b) in enumerate(pairs):
+            for c in (a, b):
+                if c.index not in rows:
+                    rows[c.index] = len(cands)
+                    cands.append(c)
+            i[k], j[k] = rows[a.index], rows[b.index]
+        at: dict[int, int] = {}  # pose key -> its row in T
+        ends = np.empty((len(cands), 2), dtype=np.int64)
+        for n, c in enumerate(cands):
+            ends[n, 0] = at.setdefault(c.key_from, len(at))
+            ends[n, 1] = at.setdefault(c.key_to, len(at))
+        T = np.array([self._pose(key).matrix() for key in at])
+        Z = np.array([c.T_from_to.matrix() for c in cands])
+        R = np.array([self._entries[c.index].R for c in cands])
+        d2, near_pi = kernels.pairs_d2(T, Z, R, ends, i, j)
+        if near_pi.any():
+            near = np.flatnonzero(near_pi)
+            d2[near] = _cycles_d2(*self._composed_cycles([pairs[k] for k in near]))
+        return d2
 
     def _composed_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
-        """``(e, Ad_i, Ad_j, R_i, R_j)`` of :meth:`_stacked_cycles`, composed pair by pair in GTSAM."""
+        """``(e, Ad_i, Ad_j, R_i, R_j)`` of PCM's cycles (:meth:`_pairs_d2`), composed pair by pair in GTSAM: the
+        cycle errors and the adjoints that move right perturbations of ``z_i`` and ``z_j`` to the cycle's right
+        end, and both closures' covariances."""
         est = self._pose
         e, Ad_i, Ad_j = [], [], []
         for i, j in pairs:
@@ -1714,24 +1722,6 @@ class ConsistencyVerifier(Verifier):
         R_j = np.array([self._entries[j.index].R for _, j in pairs])
         return np.array(e), np.array(Ad_i), np.array(Ad_j), R_i, R_j
 
-    def _stacked_cycles(self, pairs: Sequence[tuple[Candidate, Candidate]]) -> tuple[np.ndarray, ...]:
-        """:func:`cycle_errors` of many pairs and both closures' covariances, ``(e, Ad_i, Ad_j, R_i, R_j)``: each
-        pose and each candidate gathered once (a pool's pairs share them), then indexed."""
-        by_index = {c.index: c for pair in pairs for c in pair}
-        ids = np.array([(i.index, j.index) for i, j in pairs])
-        indices, at = np.unique(ids, return_inverse=True)
-        at = at.reshape(ids.shape)
-        cands = [by_index[int(k)] for k in indices]
-        keys = np.array([(c.key_from, c.key_to) for c in cands], dtype=np.uint64)
-        poses, where = np.unique(keys, return_inverse=True)
-        where = where.reshape(keys.shape)
-        T = np.array([self._pose(int(k)).matrix() for k in poses])
-        Z = np.array([c.T_from_to.matrix() for c in cands])
-        R = np.array([self._entries[c.index].R for c in cands])
-        i, j = at[:, 0], at[:, 1]
-        e, Ad_i, Ad_j = cycle_errors(T[where[i, 0]], T[where[i, 1]], T[where[j, 0]], T[where[j, 1]], Z[i], Z[j])
-        return e, Ad_i, Ad_j, R[i], R[j]
-
     def _row_add(self, a: int, tested: Iterable[int], passed: Iterable[int]) -> None:
         """Pairs (a, b) tested, for each b of ``tested``, and those of them that ``passed``."""
         row = self._pair_rows.setdefault(a, (set(), set()))
@@ -1740,9 +1730,9 @@ class ConsistencyVerifier(Verifier):
 
     def _max_clique(self, indices: list[int]) -> tuple[list[int], bool]:
         """The first largest clique of pairwise consistent candidates among ``indices``, branch and bound over the
-        pool's order (positions as bits), bounded by greedy colourings (:func:`_peel`). Past
-        ``clique_budget`` nodes it returns the largest clique found, the branch it cut completed greedily. Returns
-        the clique and whether the search was cut."""
+        pool's order (positions as bits), bounded by greedy colourings (Tomita's), compiled
+        (:func:`kernels.max_clique`). Past ``clique_budget`` nodes it returns the largest clique found, the branch
+        it cut completed greedily. Returns the clique and whether the search was cut."""
         cands = [self._entries[i].candidate for i in indices]
         n = len(cands)
         at: dict[int, list[int]] = {}  # positions of each candidate in the pool
@@ -1774,39 +1764,11 @@ class ConsistencyVerifier(Verifier):
                     if q > p:
                         adj[p] |= 1 << q
                         adj[q] |= 1 << p
-        best: list[int] = []
-        nodes = 0
-
-        def expand(clique: list[int], options: int) -> None:
-            nonlocal best, nodes
-            nodes += 1
-            if nodes > budget:  # out of budget: the first branch cut is completed greedily, in pool order
-                while nodes == budget + 1 and options:
-                    v = (options & -options).bit_length() - 1
-                    clique, options = clique + [v], options & adj[v]
-                best = clique if len(clique) > len(best) else best
-                return
-            if len(clique) + options.bit_count() <= len(best):
-                return
-            if not options:
-                best = clique
-                return
-            tops: list[int] = []  # highest position of each colour class of the options, peeled as needed
-            left = options
-            while options:  # options in ascending position
-                need = max(len(best) - len(clique), 0)  # a branch must add more than this
-                while len(tops) <= need and left:
-                    top, left = _peel(left, adj)
-                    tops.append(top)
-                v = (options & -options).bit_length() - 1
-                if options.bit_count() <= need or len(tops) <= need or tops[need] < v:
-                    return
-                options &= options - 1  # what follows v
-                expand(clique + [v], options & adj[v])
-
-        budget = self.config.clique_budget
-        expand([], (1 << n) - 1)
-        return [indices[k] for k in best], nodes > budget
+        words = max(1, (n + 63) // 64)
+        bits = np.array([[(row >> (64 * w)) & 0xFFFFFFFFFFFFFFFF for w in range(words)] for row in adj],
+                        dtype=np.uint64).reshape(n, words)
+        found, visited = kernels.max_clique(bits, n, self.config.clique_budget)
+        return [indices[k] for k in found.tolist()], visited > self.config.clique_budget
 
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:
         """Whitened residual² of ``entry`` at the current estimate, over σ0² when ``calibrated``."""
@@ -1951,10 +1913,6 @@ def _spread(items: list, n: int) -> list:
     return [items[int(round(k * (len(items) - 1) / (n - 1)))] for k in range(n)] if n > 1 else items[-1:]
 
 
-#: From this many pairs on, a pairwise test composes the cycles stacked in numpy instead of pair by pair in
-#: GTSAM (measured on 44 candidates' pairs: 842 against 598 µs for 170 pairs, 314 against 350 µs for 64).
-STACKED_PAIRS = 96
-STACKED_CHUNK = 4096  # ... and at most this many at once (each stacked array of 6x6 a pair then holds 1.2 MB)
 
 
 @lru_cache(maxsize=16)

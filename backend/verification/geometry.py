@@ -28,6 +28,8 @@ from scipy.linalg import lapack
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from backend.verification import kernels
+
 
 def _ranks(chains: list[int]) -> list[int]:
     """Each node's place along its chain, nodes listed in the order they were added."""
@@ -135,31 +137,6 @@ def log_poses(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return e
 
 
-def inverse_transforms(T: np.ndarray) -> np.ndarray:
-    """Inverses of stacked 4x4 rigid transforms."""
-    R_t = np.swapaxes(T[:, :3, :3], 1, 2)
-    inverse = np.zeros_like(T)
-    inverse[:, :3, :3] = R_t
-    inverse[:, :3, 3] = -np.einsum("nij,nj->ni", R_t, T[:, :3, 3])
-    inverse[:, 3, 3] = 1.0
-    return inverse
-
-
-def cycle_errors(T_a_i: np.ndarray, T_b_i: np.ndarray, T_a_j: np.ndarray, T_b_j: np.ndarray, Z_i: np.ndarray,
-                 Z_j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """PCM's cycle through closures ``i: a_i -> b_i`` and ``j: a_j -> b_j`` (stacked 4x4: the estimate's poses of
-    their ends, their measurements ``Z``): ``e = Log(Z_i · tail)`` with ``tail = T̂(b_i→b_j) · Z_j⁻¹ · T̂(a_j→a_i)``,
-    and the adjoints that move right perturbations of ``Z_i`` and ``Z_j`` to the cycle's right end, ``Ad(tail⁻¹)``
-    and ``Ad(T̂(a_j→a_i)⁻¹ · Z_j)``: ``(e, Ad_i, Ad_j)``."""
-    A = inverse_transforms(T_a_j) @ T_a_i
-    tail = inverse_transforms(T_b_i) @ T_b_j @ inverse_transforms(Z_j) @ A
-    E = Z_i @ tail
-    back = inverse_transforms(tail)
-    J = inverse_transforms(A) @ Z_j
-    return (log_poses(E[:, :3, :3], E[:, :3, 3]), adjoints(back[:, :3, :3], back[:, :3, 3]),
-            adjoints(J[:, :3, :3], J[:, :3, 3]))
-
-
 class _Entries:
     """Both directions of every factor (the undirected graph as a directed one: searched with ``directed=True``,
     scipy does not transpose it at every search, 185 against 112 µs a search on 1,200 poses), kept sorted by
@@ -178,12 +155,16 @@ class _Entries:
     def csr(self, on: np.ndarray, w: np.ndarray, n: int) -> csr_matrix:
         """The ``n``-node graph of the factors ``on`` (at most one per pair of nodes) weighted ``w``: the same
         matrix as scipy's COO to CSR conversion (canonical: columns ascending within a row)."""
+        return self.csr_edges(on, w, n)[0]
+
+    def csr_edges(self, on: np.ndarray, w: np.ndarray, n: int) -> tuple[csr_matrix, np.ndarray]:
+        """:meth:`csr`, and the factor of each of its entries (aligned with its ``indices``)."""
         if self._new:
             self._merge()
         mask = on[self._edges]
         keys, edges = self._keys[mask], self._edges[mask]
         indptr = np.searchsorted(keys >> 32, np.arange(n + 1)).astype(np.int32)
-        return csr_matrix((w[edges], (keys & 0xFFFFFFFF).astype(np.int32), indptr), shape=(n, n))
+        return csr_matrix((w[edges], (keys & 0xFFFFFFFF).astype(np.int32), indptr), shape=(n, n)), edges
 
     def _merge(self) -> None:
         """The entries added since into the sorted ones where ``np.insert`` would place them (after equal keys), in
@@ -254,6 +235,8 @@ def _grown(graph: csr_matrix, source: int, target: int, trees: dict) -> tuple[np
     return dist, pred
 
 
+_NO_TREE = np.zeros(1, dtype=np.int32)  # the predecessors kernels.measured takes when no search is needed
+
 #: Lightest paths kept at once (odometry alone leaves the graph as it was, so a stream of false candidates would
 #: add one each).
 WALKED_PATHS = 64
@@ -271,8 +254,9 @@ class _Masked:
     shortest-path trees searched in it per source, and what it was built from (which factors, how many nodes)."""
 
     def __init__(self, graph: csr_matrix, pair: dict[tuple[int, int], int], trees: dict, on: np.ndarray,
-                 nodes: int) -> None:
+                 nodes: int, edge_of: np.ndarray) -> None:
         self.graph, self.pair, self.trees, self.on, self.nodes = graph, pair, trees, on, nodes
+        self.edge_of = edge_of  # the factor of each entry of ``graph``, as ``pair`` maps its ends
 
     def keeps(self, on: np.ndarray, paths: PathCovariance) -> bool:
         """Whether a search of the factors ``on`` finds in this graph what it would find in a new one: the same
@@ -311,6 +295,7 @@ class PathCovariance:
         self._chain: list[int] = []
         self._rank: list[int] = []  # a node's place along its chain
         self._parent_edge: list[int] = []
+        self._pe = np.full(1024, -1, dtype=np.int64)  # _parent_edge as an array, for the compiled path walk
         self._tails: list[int] = []
         self._H: list[gtsam.Pose3] = []  # dead reckoning along its chain from the chain's first node
         self._cov = np.zeros((1024, 6, 6))  # factor covariance, its own frame
@@ -347,12 +332,14 @@ class PathCovariance:
             self._rank = _ranks(self._chain)
         if "_shared" not in state:  # saved before it was kept
             self._shared = {e for edges in self._pair_edges.values() if len(edges) > 1 for e in edges}
+        if "_pe" not in state:  # saved before it was kept
+            self._pe = np.array(self._parent_edge + [-1] * max(1024 - len(self._parent_edge), 0), dtype=np.int64)
 
     @staticmethod
     def _caches() -> dict:
         """Caches rebuilt on demand (not saved, and reset in a state saved by an older version)."""
         return {"_factors": [], "_walked": ((-1, -1), {}), "_csr": None, "_held": set(), "_touched": [],
-                "_hidden_memo": ((-1, -1), {})}
+                "_hidden_memo": ((-1, -1), {}), "_masked": [], "_masked_for": ((-1, -1), {})}
 
     def _id(self, key: int) -> int:
         n = self._node.get(key)
@@ -398,6 +385,7 @@ class PathCovariance:
         self._C[edge] = world_covariance(T_v, cov)
         if extends and self._chain[v] == self._chain[u] and self._parent_edge[v] == -1:
             self._parent_edge[v] = edge
+            self._pe[v] = edge
             self._P[v] = self._P[u] + self._C[edge]
             self._H[v] = self._H[u].compose(z)
         self._cov[edge] = cov
@@ -422,6 +410,8 @@ class PathCovariance:
             n = len(self._chain)
             if n == len(self._P):
                 self._P = np.concatenate([self._P, np.zeros_like(self._P)])
+            if n == len(self._pe):
+                self._pe = np.concatenate([self._pe, np.full(len(self._pe), -1, dtype=np.int64)])
             if n == v and extends and self._tails[self._chain[u]] == u:
                 chain = self._chain[u]
                 self._tails[chain] = v
@@ -689,10 +679,10 @@ class PathCovariance:
         on, pair = self._mask(hidden)
         masked = None if fresh else next((g for g in self._masked if g.keeps(on, self)), None)
         if masked is None:
-            graph = self._entries.csr(on, self._w, len(self._keys))
+            graph, edge_of = self._entries.csr_edges(on, self._w, len(self._keys))
             # Without overrides the live pair map serves: any graph whose factors match the current ones sees the
             # same factor between each pair of poses (a copy costs ms on w10000's 100,000 pairs).
-            masked = _Masked(graph, {**self._pair, **pair} if pair else self._pair, {}, on, len(self._keys))
+            masked = _Masked(graph, {**self._pair, **pair} if pair else self._pair, {}, on, len(self._keys), edge_of)
         self._masked = [masked] + [g for g in self._masked if g is not masked][:MASKED_GRAPHS - 1]
         known[hidden] = masked
         return masked
@@ -736,7 +726,13 @@ class PathCovariance:
         """``(h, W)`` along the lightest path from ``a`` to ``b`` that avoids the factors ``without``: ``h`` the
         composition of the path's measurements (dead reckoning of ``T_a⁻¹T_b``, independent of the estimate, so
         a closure is tested against the evidence that does not include it), ``W`` as in :meth:`world`."""
-        steps = self._avoiding(key_a, key_b, without)
+        a, b = self._node.get(key_a), self._node.get(key_b)
+        if a is None or b is None:
+            return None
+        hidden = self._hidden(without)
+        if hidden:  # the walk, the composition and the sum compiled (kernels.measured)
+            return self._masked_measured(a, b, hidden, self._masked_graph(hidden))[0]
+        steps = self._steps(a, b)
         if steps is None:
             return None
         h = gtsam.Pose3()
@@ -747,6 +743,42 @@ class PathCovariance:
         for (e, node), u in zip(steps, self._u[edges].tolist(), strict=True):
             h = h.compose(z[e] if u == node else z[e].inverse())
         return h, self._C[edges].sum(axis=0)
+
+    def measured_many(self, ends: list[tuple[int, int]], without: Collection[int] = ()
+                      ) -> list[tuple[gtsam.Pose3, np.ndarray] | None]:
+        """:meth:`measured` of each pair of poses in ``ends``, the factors ``without`` looked up once (a group's
+        members are measured without the same factors)."""
+        hidden = self._hidden(without)
+        if not hidden:
+            return [self.measured(a, b, without) for a, b in ends]
+        nodes = [(self._node.get(a), self._node.get(b)) for a, b in ends]
+        masked = self._masked_graph(hidden)
+        out = []
+        for a, b in nodes:
+            found = None
+            if a is not None and b is not None:
+                found, masked = self._masked_measured(a, b, hidden, masked)
+            out.append(found)
+        return out
+
+    def _masked_measured(self, a: int, b: int, hidden: tuple[int, ...], masked: _Masked
+                         ) -> tuple[tuple[gtsam.Pose3, np.ndarray] | None, _Masked]:
+        """:meth:`measured` in ``masked``, the graph without the factors ``hidden``, as :meth:`_masked_steps`
+        walks it, and the graph it walked (built afresh when a node lies off every chain of ``masked``)."""
+        pe, u = self._pe, self._u
+        qa, qb = kernels.anchor(a, masked.nodes, pe, u), kernels.anchor(b, masked.nodes, pe, u)
+        if qa < 0 or qb < 0:  # a node off every chain, added since the graph was built
+            masked = self._masked_graph(hidden, fresh=True)
+            qa, qb = kernels.anchor(a, masked.nodes, pe, u), kernels.anchor(b, masked.nodes, pe, u)
+        pred = _NO_TREE
+        if qa != qb:
+            pred = _grown(masked.graph, qb, qa, masked.trees)[1]
+            while len(masked.trees) > MASKED_TREES:  # the oldest searches go first
+                del masked.trees[next(iter(masked.trees))]
+        graph = masked.graph
+        found, h, W = kernels.measured(a, b, qa, qb, pred, graph.indptr, graph.indices, masked.edge_of, pe, u,
+                                       self._Z, self._C)
+        return ((gtsam.Pose3(h), W) if found else None), masked
 
     def relative(self, key_a: int, key_b: int, T_b: gtsam.Pose3) -> np.ndarray | None:
         """Upper bound on the covariance of ``T_a⁻¹T_b`` (right perturbation at b); None without a path."""

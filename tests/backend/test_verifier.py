@@ -15,8 +15,7 @@ from backend.io.graphs import Edge, PoseGraph
 from backend.replay import wire_pose
 from backend.session import Session
 from backend.validation import parse_factors
-from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians
-from backend.verification.consistency import _peel
+from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians, kernels
 from backend.verification.geometry import PathCovariance
 from tests.benchmarks.helpers import load_benchmark
 
@@ -543,6 +542,56 @@ def test_path_graph_is_scipys_csr_of_the_active_factors():
                 assert np.array_equal(getattr(got, field)[:size], getattr(want, field)), field
 
 
+def test_compiled_walk_measures_the_lightest_path_the_python_walk_steps():
+    """``measured`` without some factors (the compiled walk: chains, the lightest path, the composition and the sum)
+    equals the steps :meth:`PathCovariance._avoiding` walks, composed in GTSAM, as the graph grows by odometry
+    after a masked graph is built (reached along chains), by a pose off every chain (a graph built afresh), and as
+    closures come and go; between poses one chain joins (its fresh ends meet) and with no path at all."""
+    rng = np.random.default_rng(9)
+    n = 60
+    poses = {k: _random_pose(rng) for k in range(n + 40)}
+
+    def odometry(u: int, v: int) -> None:
+        paths.add(u, v, np.diag(rng.uniform(0.01, 0.1, 6)), poses[v], poses[u].between(poses[v]))
+
+    paths = PathCovariance()
+    for k in range(n - 1):
+        odometry(k, k + 1)
+    closures = []
+    for _ in range(25):
+        u, v = sorted(int(x) for x in rng.choice(n, 2, replace=False))
+        closures.append(paths.add(u, v, np.diag(rng.uniform(0.01, 1, 6)), poses[v], poses[u].between(poses[v])
+                                  .compose(gtsam.Pose3.Expmap(rng.normal(size=6) * 0.05))))
+    paths.add(200, 201, np.eye(6), poses[1], gtsam.Pose3())  # an island: no path to the rest
+    compared = 0
+    for step in range(12):
+        if step == 4:
+            odometry(30, n + 30)  # a new pose off the middle of a chain: a chain of its own
+        elif step % 3 == 1:
+            last = max(k for k in range(n + 40) if k in paths and k < n + 30)
+            odometry(last, last + 1)  # the chain grows: a masked graph built before is kept
+        elif step % 3 == 2:
+            paths.set_active(closures[int(rng.integers(len(closures)))], bool(rng.integers(2)))
+        hidden = [int(e) for e in rng.choice(closures, 8, replace=False)]
+        keys = [k for k in range(n + 40) if k in paths] + [200]
+        for a, b in rng.choice(keys, (30, 2)).tolist():
+            got = paths.measured(a, b, hidden)
+            steps = paths._avoiding(a, b, hidden)
+            if steps is None:
+                assert got is None
+                continue
+            h = gtsam.Pose3()
+            for e, node in steps:
+                h = h.compose(paths._z[e] if paths._u[e] == node else paths._z[e].inverse())
+            W = paths._C[[e for e, _ in steps]].sum(axis=0) if steps else np.zeros((6, 6))
+            assert got is not None
+            np.testing.assert_allclose(got[0].matrix(), h.matrix(), atol=1e-9)
+            np.testing.assert_allclose(got[1], W, rtol=1e-12, atol=1e-15)
+            assert paths.measured_many([(a, b)], hidden)[0][0].equals(got[0], 1e-12)
+            compared += 1
+    assert compared > 250
+
+
 def test_variance_factor_window_quantile_is_numpys():
     """σ0²'s sliding-window quantile, kept sorted incrementally, is the very float ``np.quantile`` gives."""
     from backend.verification.consistency import linear_quantile
@@ -661,14 +710,11 @@ class _PosesView:
         return start, []
 
 
-@pytest.mark.parametrize("stacked_from", [1, 10**9])  # cycles stacked in numpy, or composed pair by pair in GTSAM
-def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(monkeypatch, stacked_from):
+def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives():
     """PCM's d² of two closures: the cycle z_i · T(b_i→b_j) · z_j⁻¹ · T(a_j→a_i), its covariance propagated from
-    both measurements' by numerical Jacobians; the stacked test equals the pairs one at a time."""
+    both measurements' by numerical Jacobians; the compiled test of many pairs equals GTSAM's compositions."""
     import backend.verification.consistency as consistency
 
-    monkeypatch.setattr(consistency, "STACKED_PAIRS", stacked_from)
-    monkeypatch.setattr(consistency, "STACKED_CHUNK", 5)  # the 21 pairs in chunks
     rng = np.random.default_rng(11)
     poses = {k: _random_pose(rng) for k in range(8)}
     ends = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 3), (1, 6), (5, 2)]
@@ -682,11 +728,9 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(mon
     verifier = ConsistencyVerifier()
     verifier.decide(candidates, _PosesView(poses))
     pairs = [(i, j) for i in candidates for j in candidates if i.index < j.index]
-    stacked = verifier._pairs_d2(pairs)
-    # the numpy and the GTSAM compositions of the same cycles
-    np.testing.assert_allclose(consistency._cycles_d2(*verifier._stacked_cycles(pairs)),
-                               consistency._cycles_d2(*verifier._composed_cycles(pairs)), rtol=1e-11, atol=0)
-    for (i, j), d2 in zip(pairs, stacked, strict=True):
+    compiled = verifier._pairs_d2(pairs)
+    np.testing.assert_allclose(compiled, consistency._cycles_d2(*verifier._composed_cycles(pairs)), rtol=1e-11, atol=0)
+    for (i, j), d2 in zip(pairs, compiled, strict=True):
         B = poses[i.key_to].between(poses[j.key_to])
         A = poses[j.key_from].between(poses[i.key_from])
 
@@ -704,32 +748,47 @@ def test_pairwise_test_matches_the_cycle_covariance_by_numerical_derivatives(mon
         assert d2 == pytest.approx(verifier.pair_consistent(i, j)[1], rel=1e-12)
 
 
-def test_stacked_cycles_are_gtsams():
-    """PCM's cycles and their adjoints stacked in numpy agree with GTSAM's compositions pair by pair, on random
-    SE(3) from tiny rotations to rotations near π (where GTSAM's own Logmap takes over)."""
-    from backend.verification.geometry import cycle_errors
+def test_compiled_cycles_are_gtsams():
+    """The compiled pairwise test agrees with GTSAM's compositions pair by pair, on random SE(3) from tiny
+    rotations to a few radians, and leaves cycles near a half turn (GTSAM's other branch) to GTSAM."""
+    import backend.verification.consistency as consistency
 
     rng = np.random.default_rng(12)
-    rows, want = [], []
+    T, Z, R, ends, want, half_turns = [], [], [], [], [], []
     for scale in (1e-12, 1e-6, 0.1, 1.0, 3.0):
         for _ in range(30):
             a_i, b_i, a_j, b_j = (gtsam.Pose3.Expmap(np.r_[rng.normal(size=3) * scale, rng.normal(size=3) * 10])
                                   for _ in range(4))
             z_i = a_i.between(b_i).compose(gtsam.Pose3.Expmap(rng.normal(size=6) * scale))
             z_j = a_j.between(b_j)
-            rows.append([p.matrix() for p in (a_i, b_i, a_j, b_j, z_i, z_j)])
+            covs = []
+            for _ in range(2):
+                L = np.diag(rng.uniform(0.01, 1.0, 6)) @ np.linalg.qr(rng.normal(size=(6, 6)))[0]
+                covs.append(L @ L.T)
+            row = len(T)
+            T += [p.matrix() for p in (a_i, b_i, a_j, b_j)]
+            Z += [z_i.matrix(), z_j.matrix()]
+            R += covs
+            ends += [(row, row + 1), (row + 2, row + 3)]
             A = a_j.between(a_i)
             tail = b_i.between(b_j).compose(z_j.inverse()).compose(A)
-            want.append((gtsam.Pose3.Logmap(z_i.compose(tail)), tail.inverse().AdjointMap(),
-                         A.inverse().compose(z_j).AdjointMap()))
-    # a cycle that closes a half turn short of identity: GTSAM's branch, not the stacked formula
-    flip = gtsam.Pose3(gtsam.Rot3.Rz(np.pi - 1e-6), np.ones(3))
-    rows.append([gtsam.Pose3().matrix()] * 4 + [flip.matrix(), gtsam.Pose3().matrix()])
-    want.append((gtsam.Pose3.Logmap(flip), np.eye(6), np.eye(6)))
-    M = np.array(rows)
-    e, Ad_i, Ad_j = cycle_errors(*(M[:, k] for k in range(6)))
-    for got, expected in zip((e, Ad_i, Ad_j), zip(*want, strict=True), strict=True):
-        np.testing.assert_allclose(got, np.array(expected), rtol=0, atol=1e-11)  # translations of ~10 m
+            e = gtsam.Pose3.Logmap(z_i.compose(tail))
+            half_turns.append(bool(np.trace(z_i.compose(tail).rotation().matrix()) + 1 < kernels.NEAR_PI))
+            S = consistency._cycles_cov(tail.inverse().AdjointMap()[None], A.inverse().compose(z_j).AdjointMap()[None],
+                                        covs[0][None], covs[1][None])[0]
+            want.append(float(e @ np.linalg.solve(S, e)))
+    flip = gtsam.Pose3(gtsam.Rot3.Rz(np.pi - 1e-6), np.ones(3))  # a cycle a half turn short of identity
+    row = len(T)
+    T += [np.eye(4)] * 4
+    Z += [flip.matrix(), np.eye(4)]
+    R += [np.eye(6)] * 2
+    ends += [(row, row + 1), (row + 2, row + 3)]
+    pairs = np.arange(0, len(Z), 2)
+    d2, near_pi = kernels.pairs_d2(np.array(T), np.array(Z), np.array(R), np.array(ends, dtype=np.int64), pairs,
+                                   pairs + 1)
+    assert near_pi.tolist() == half_turns + [True]
+    covered = ~near_pi
+    np.testing.assert_allclose(d2[covered], np.array(want)[covered[:-1]], rtol=1e-9, atol=1e-12)
 
 
 def test_group_closures_are_mutually_consistent():
@@ -1690,29 +1749,104 @@ def test_a_clique_search_out_of_budget_returns_a_clique_found_greedily_in_pool_o
 def test_peeled_colour_classes_partition_the_options_into_independent_sets_with_descending_tops():
     """The colouring bound's classes: each is an independent set holding the highest position left, so the tops
     descend, and no clique among the options from a position on has more vertices than the classes whose top is
-    at or above it (checked against brute force on a small random graph)."""
+    at or above it (checked against brute force on a small random graph). Bit sets of two 64-bit words."""
     rng = np.random.default_rng(3)
-    n = 14
+    n, offset = 14, 60  # positions 60..73 straddle the words
     adj = [0] * n
     for i in range(n):
         for j in range(i + 1, n):
             if rng.random() < 0.6:
                 adj[i] |= 1 << j
                 adj[j] |= 1 << i
-    left, tops, members = (1 << n) - 1, [], []
-    while left:
-        top, rest = _peel(left, adj)
-        cls = left & ~rest
-        assert top == left.bit_length() - 1 and cls >> top & 1
+
+    def words(bits: int) -> np.ndarray:
+        return np.array([(bits << offset) >> (64 * w) & 0xFFFFFFFFFFFFFFFF for w in range(2)], dtype=np.uint64)
+
+    def value(w: np.ndarray) -> int:
+        return (int(w[0]) | int(w[1]) << 64) >> offset
+
+    adjacency = np.zeros((offset + n, 2), dtype=np.uint64)
+    for v in range(n):
+        adjacency[offset + v] = words(adj[v])
+    left, tops, members = words((1 << n) - 1), [], []
+    while value(left):
+        before = value(left)
+        top = kernels._peel(left, adjacency) - offset
+        cls = before & ~value(left)
+        assert top == before.bit_length() - 1 and cls >> top & 1
         assert all(not (adj[v] & cls) for v in range(n) if cls >> v & 1)  # independent
         tops.append(top)
         members.append(cls)
-        left = rest
     assert tops == sorted(tops, reverse=True) and sum(c.bit_count() for c in members) == n
     cliques = [m for m in range(1, 1 << n) if all(m & ~(1 << v) & ~adj[v] == 0 for v in range(n) if m >> v & 1)]
     for v in range(n):
         largest = max((m >> v << v).bit_count() for m in cliques if m >> v << v == m)
         assert largest <= sum(t >= v for t in tops)
+
+
+def _branch_and_bound(adj: list[int], n: int, budget: int) -> tuple[list[int], int]:
+    """The clique search :func:`kernels.max_clique` compiles, in Python (bit sets as ints): its visiting order,
+    its colouring bound and its cut at ``budget`` nodes. Returns ``(clique, nodes visited)``."""
+    best: list[int] = []
+    nodes = 0
+
+    def peel(left: int) -> tuple[int, int]:
+        top, q = left.bit_length() - 1, left
+        while q:
+            v = q.bit_length() - 1
+            q = (q & ~adj[v]) ^ (1 << v)
+            left ^= 1 << v
+        return top, left
+
+    def expand(clique: list[int], options: int) -> None:
+        nonlocal best, nodes
+        nodes += 1
+        if nodes > budget:
+            while nodes == budget + 1 and options:
+                v = (options & -options).bit_length() - 1
+                clique, options = clique + [v], options & adj[v]
+            best = clique if len(clique) > len(best) else best
+            return
+        if len(clique) + options.bit_count() <= len(best):
+            return
+        if not options:
+            best = clique
+            return
+        tops: list[int] = []
+        left = options
+        while options:
+            need = max(len(best) - len(clique), 0)
+            while len(tops) <= need and left:
+                top, left = peel(left)
+                tops.append(top)
+            v = (options & -options).bit_length() - 1
+            if options.bit_count() <= need or len(tops) <= need or tops[need] < v:
+                return
+            options &= options - 1
+            expand(clique + [v], options & adj[v])
+
+    expand([], (1 << n) - 1)
+    return best, nodes
+
+
+@pytest.mark.parametrize("n", [0, 1, 5, 40, 64, 65, 130, 271])
+def test_the_compiled_clique_search_visits_the_nodes_the_branch_and_bound_visits(n):
+    """Node for node: the same clique and the same count of nodes visited, within budget and cut by it, from
+    sparse to dense pools and across the 64-bit words of its bit sets (a pool holds up to 256 + 15)."""
+    rng = np.random.default_rng(n)
+    for density in (0.1, 0.5, 0.9, 0.97):
+        adj = [0] * n
+        for p in range(n):
+            for q in range(p + 1, n):
+                if rng.random() < density:
+                    adj[p] |= 1 << q
+                    adj[q] |= 1 << p
+        words = max(1, (n + 63) // 64)
+        bits = np.array([[(row >> (64 * w)) & 0xFFFFFFFFFFFFFFFF for w in range(words)] for row in adj],
+                        dtype=np.uint64).reshape(n, words)
+        for budget in (1, 3, 200, 20_000):
+            found, visited = kernels.max_clique(bits, n, budget)
+            assert (found.tolist(), visited) == _branch_and_bound(adj, n, budget)
 
 
 def test_a_strict_gate_rejection_computes_its_gate_power_only_when_a_clean_gate_asks_for_it(monkeypatch):
