@@ -1764,10 +1764,7 @@ class ConsistencyVerifier(Verifier):
                     if q > p:
                         adj[p] |= 1 << q
                         adj[q] |= 1 << p
-        words = max(1, (n + 63) // 64)
-        bits = np.array([[(row >> (64 * w)) & 0xFFFFFFFFFFFFFFFF for w in range(words)] for row in adj],
-                        dtype=np.uint64).reshape(n, words)
-        found, visited = kernels.max_clique(bits, n, self.config.clique_budget)
+        found, visited = kernels.max_clique(kernels.bit_rows(adj, n), n, self.config.clique_budget)
         return [indices[k] for k in found.tolist()], visited > self.config.clique_budget
 
     def _residual2(self, entry: _Entry, calibrated: bool = True) -> float:

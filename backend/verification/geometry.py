@@ -258,6 +258,14 @@ class _Masked:
         self.graph, self.pair, self.trees, self.on, self.nodes = graph, pair, trees, on, nodes
         self.edge_of = edge_of  # the factor of each entry of ``graph``, as ``pair`` maps its ends
 
+    def tree(self, source: int, target: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shortest-path tree from ``source`` in this graph, grown until it holds ``target`` (:func:`_grown`); the
+        oldest searches go first past ``MASKED_TREES``."""
+        found = _grown(self.graph, source, target, self.trees)
+        while len(self.trees) > MASKED_TREES:
+            del self.trees[next(iter(self.trees))]
+        return found
+
     def keeps(self, on: np.ndarray, paths: PathCovariance) -> bool:
         """Whether a search of the factors ``on`` finds in this graph what it would find in a new one: the same
         factors, and any added since only extend chains by new poses (reached along them, never through them)."""
@@ -660,9 +668,7 @@ class PathCovariance:
             masked = self._masked_graph(hidden, fresh=True)
             ends = self._ends(a, b, masked.nodes)
         qa, ea, qb, eb, met = ends
-        between = [] if met else self._path(qa, qb, _grown(masked.graph, qb, qa, masked.trees), masked.pair)
-        while len(masked.trees) > MASKED_TREES:  # the oldest searches go first
-            del masked.trees[next(iter(masked.trees))]
+        between = [] if met else self._path(qa, qb, masked.tree(qb, qa), masked.pair)
         return _joined(ea, between, eb, self._u, self._v)
 
     def _masked_graph(self, hidden: tuple[int, ...], fresh: bool = False) -> _Masked:
@@ -770,11 +776,7 @@ class PathCovariance:
         if qa < 0 or qb < 0:  # a node off every chain, added since the graph was built
             masked = self._masked_graph(hidden, fresh=True)
             qa, qb = kernels.anchor(a, masked.nodes, pe, u), kernels.anchor(b, masked.nodes, pe, u)
-        pred = _NO_TREE
-        if qa != qb:
-            pred = _grown(masked.graph, qb, qa, masked.trees)[1]
-            while len(masked.trees) > MASKED_TREES:  # the oldest searches go first
-                del masked.trees[next(iter(masked.trees))]
+        pred = masked.tree(qb, qa)[1] if qa != qb else _NO_TREE
         graph = masked.graph
         found, h, W = kernels.measured(a, b, qa, qb, pred, graph.indptr, graph.indices, masked.edge_of, pe, u,
                                        self._Z, self._C)

@@ -330,6 +330,14 @@ def _peel(left: np.ndarray, adj: np.ndarray) -> int:
         _flip(left, v)
 
 
+def bit_rows(rows: list[int], n: int) -> np.ndarray:
+    """Bit sets held as Python ints (bit ``q`` of ``rows[p]``) as the ``(n, words)`` 64-bit words
+    :func:`max_clique` takes."""
+    words = max(1, (n + 63) // 64)
+    return np.array([[(row >> (64 * w)) & 0xFFFFFFFFFFFFFFFF for w in range(words)] for row in rows],
+                    dtype=np.uint64).reshape(n, words)
+
+
 @njit(cache=True)
 def max_clique(adj: np.ndarray, n: int, budget: int) -> tuple[np.ndarray, int]:
     """The first largest clique of the graph on positions ``0..n-1`` whose rows of ``adj`` (n, words) are bit sets

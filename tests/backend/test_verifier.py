@@ -1841,9 +1841,7 @@ def test_the_compiled_clique_search_visits_the_nodes_the_branch_and_bound_visits
                 if rng.random() < density:
                     adj[p] |= 1 << q
                     adj[q] |= 1 << p
-        words = max(1, (n + 63) // 64)
-        bits = np.array([[(row >> (64 * w)) & 0xFFFFFFFFFFFFFFFF for w in range(words)] for row in adj],
-                        dtype=np.uint64).reshape(n, words)
+        bits = kernels.bit_rows(adj, n)
         for budget in (1, 3, 200, 20_000):
             found, visited = kernels.max_clique(bits, n, budget)
             assert (found.tolist(), visited) == _branch_and_bound(adj, n, budget)
