@@ -115,6 +115,12 @@ class SessionConfig(BaseModel):
     settle_min_created: int = Field(
         default=2, ge=1, description="Batches creating at least this many poses get extra relinearising updates.")
     settle_updates: int = Field(default=3, ge=0, description="How many extra updates such a batch gets.")
+    merge_reviews: bool = Field(
+        default=True, description="A verifier review's changes (closures it accepts or retracts after an update) "
+        "enter iSAM2 with the next batch's update, one update instead of two, if that batch brings no loop "
+        "closure and nothing reads the estimate before it; any read, and a batch with loop closures (its "
+        "verifier reads the estimate), applies them first. Measured on manhattan local 100 % (seed 1, "
+        "interleaved in one process): 0.90 of the stream's time.")
     refine_max_iterations: int = Field(default=100, ge=1)
     refine_relative_tolerance: float = Field(default=1e-7, gt=0)
     verifier: VerifierConfig = Field(
@@ -228,6 +234,9 @@ class Session:
         self.resolves: list[RefineResult] = []  # solves from dead reckoning the verifier asked for (this process)
         self._minimum_per_factor: float | None = None  # the last such solve's error per active factor
         self.version = 0  # bumps on every change of the estimate
+        # A review's changes iSAM2 has not taken yet (merge_reviews): decided, logged and in the records' statuses
+        self._review: Update | None = None
+        self.on_flush: Callable[[], None] | None = None  # after each flush_review that ran (a durable host logs it)
 
     # ------------------------------------------------------------------------------------ properties
     @property
@@ -244,11 +253,18 @@ class Session:
 
     @property
     def num_factors(self) -> int:
+        self.flush_review()
         return sum(1 for r in self._records if r.active)
 
     @property
     def records(self) -> Sequence[FactorRecord]:
+        self.flush_review()  # a record's ``active`` is its slot in iSAM2
         return self._records
+
+    @property
+    def review_pending(self) -> bool:
+        """Whether a review's changes wait for the next batch's update (:meth:`flush_review`)."""
+        return self._review is not None
 
     @property
     def decisions(self) -> Sequence[DecisionEvent]:
@@ -261,6 +277,8 @@ class Session:
     def apply(self, specs: Sequence[Spec]) -> BatchResult:
         """Validate ``specs`` as a whole, then apply them in one iSAM2 update; all or nothing."""
         start = time.perf_counter()
+        if self._review is not None and any(isinstance(spec, LoopClosureFactor) for spec in specs):
+            self.flush_review()  # the verifier's decide reads the estimate, and predicts new poses from it
         plan = BatchPlan(self, specs)
         plan.validate()
         batch = self._batches + 1
@@ -270,8 +288,9 @@ class Session:
             latest = {robot: self.latest_pose(robot) for robot in robots if robot in self._robots}
             return BatchResult(batch, plan.results(), latest, [], time.perf_counter() - start)
         decisions = self._decide(plan)
-        update = plan.build(batch, decisions)
+        update = self._with_review(plan.build(batch, decisions))
         self._run_update(update, what=f"batch {batch}")
+        self._review = None
         self._commit(plan, update, batch, decisions)
         self._settle(len(plan.created))
         latest = self._refresh_latest(plan.touched_robots)
@@ -281,6 +300,7 @@ class Session:
 
     def retract(self, factor_id: str) -> FactorResult:
         """Remove the active factor with client id ``factor_id`` from the graph."""
+        self.flush_review()
         record = self._by_id.get(factor_id)
         if record is None:
             raise NotFoundError(f"no factor with id {factor_id!r} in session {self.name!r}", field="id")
@@ -304,6 +324,7 @@ class Session:
 
     # --------------------------------------------------------------------------------------- reads
     def latest_pose(self, robot: str) -> tuple[PoseKey, gtsam.Pose3]:
+        self.flush_review()
         state = self._robot(robot)
         if not state.fresh:
             state.latest_pose = self._isam.calculateEstimatePose3(state.latest_key)
@@ -311,6 +332,7 @@ class Session:
         return PoseKey(robot, state.latest_index), state.latest_pose
 
     def pose(self, key: PoseKey) -> gtsam.Pose3:
+        self.flush_review()
         gkey = self._existing(key)
         if self._estimate is not None:
             return self._estimate.atPose3(gkey)
@@ -318,6 +340,7 @@ class Session:
 
     def estimate(self) -> gtsam.Values:
         """All values (poses and, with IMU, velocities and biases); cached until the next update."""
+        self.flush_review()
         if self._estimate is None:
             self._estimate = self._isam.calculateEstimate()
         return self._estimate
@@ -394,20 +417,24 @@ class Session:
 
     def marginal_covariance(self, key: PoseKey) -> np.ndarray:
         """6x6 marginal covariance of a pose, GTSAM order [rx, ry, rz, tx, ty, tz], body frame."""
+        self.flush_review()
         return self._isam.marginalCovariance(self._existing(key))
 
     # SessionView for verifiers
     def pose_estimate(self, gtsam_key: int) -> gtsam.Pose3:
+        self.flush_review()
         if self._estimate is not None:
             return self._estimate.atPose3(gtsam_key)
         return self._isam.calculateEstimatePose3(gtsam_key)
 
     def joint_marginal_covariance(self, key_a: int, key_b: int) -> np.ndarray:
+        self.flush_review()
         keys = gtsam.KeyVector([key_a, key_b])
         return self._isam.jointMarginalCovariance(keys).fullMatrix()
 
     def pose_marginal_covariance(self, gtsam_key: int) -> np.ndarray:
         """6x6 marginal of one pose (cheap for the newest: it sits at the Bayes-tree root)."""
+        self.flush_review()
         return self._isam.marginalCovariance(gtsam_key)
 
     def predicted_pose(self, gtsam_key: int) -> gtsam.Pose3 | None:
@@ -423,10 +450,12 @@ class Session:
         return len(self._records), [r.gtsam_factor for r in records if isinstance(r.spec, BetweenFactor)]
 
     def accepted_candidates(self) -> list[Candidate]:
+        self.flush_review()
         return [r.candidate for r in self._records if r.candidate is not None and r.active]
 
     def graph(self) -> gtsam.NonlinearFactorGraph:
         """The active factors, as they are in iSAM2 (robust kernels included)."""
+        self.flush_review()
         graph = gtsam.NonlinearFactorGraph()
         for record in self._active_records():
             graph.add(record.gtsam_factor)
@@ -446,6 +475,7 @@ class Session:
     # ------------------------------------------------------------------------------------ refinement
     def begin_refine(self) -> RefineJob:
         """Snapshot the graph and estimate for a batch solve that may run off the session's lock."""
+        self.flush_review()
         records = self._active_records()
         graph = gtsam.NonlinearFactorGraph()
         for record in records:
@@ -510,7 +540,7 @@ class Session:
         :meth:`from_state` rebuilds an identical smoother from it: the same factors in the same order seeded
         with the same values, which is exactly what the live session holds after installing the checkpoint.
         """
-        if self._journal or self._checkpoint is None:
+        if self._journal or self._checkpoint is None or self._review is not None:
             raise RuntimeError("export_state needs a fresh checkpoint (call checkpoint() or refine() first)")
         _, values, records = self._checkpoint
         keys = list(values.keys())
@@ -734,6 +764,7 @@ class Session:
         at, wait = self._cholesky_retry
         if self._batches < at:
             return
+        self.flush_review()
         records, values = self._active_records(), gtsam.Values(self.estimate())
         try:
             self._reseed(records, values)
@@ -913,13 +944,40 @@ class Session:
             elif decision.status is Status.PENDING and record.active:
                 removed.append(record)
             record.status, record.reason = decision.status.value, decision.reason
-        update = Update(factors, gtsam.Values(), added, removed)
-        self._run_update(update, what="verifier review")
-        self._journal.append(update)
+        self._review = Update(factors, gtsam.Values(), added, removed)
         for decision in changes:
             self._log_decision(by_index[decision.candidate.index])
-        self._mark_all_stale()
         self.version += 1
+        if not self.config.merge_reviews:
+            self.flush_review()
+
+    def flush_review(self) -> bool:
+        """Run the review's changes that wait for the next batch (``merge_reviews``) as their own update, as
+        every read does first; whether there were any. One update or two give other floats, so a durable host
+        logs the flushes that no logged write reproduces (reads'), and its replay flushes there too (``on_flush``);
+        a replayed flush with nothing waiting changes nothing."""
+        update, self._review = self._review, None
+        if update is None:
+            return False
+        self._run_update(update, what="verifier review")
+        self._journal.append(update)
+        self._mark_all_stale()
+        if self.on_flush is not None:
+            self.on_flush()
+        return True
+
+    def _with_review(self, update: Update) -> Update:
+        """A batch's update with the waiting review's changes in front: one iSAM2 update. The batch's new poses
+        were predicted from the estimate before the review (validation reads the newest pose as the batch before
+        left it), a guess iSAM2 linearises around and corrects in the same update. The review waits on until the
+        update succeeds: if GTSAM fails on it, the session keeps its state before, and the review still waits."""
+        review = self._review
+        if review is None:
+            return update
+        factors = gtsam.NonlinearFactorGraph(review.factors)
+        factors.push_back(update.factors)
+        return Update(factors, update.values, review.added + update.added, review.removed + update.removed,
+                      update.relinearize, update.root)
 
     def _set_status(self, record: FactorRecord, status: str, reason: str) -> None:
         record.status, record.reason = status, reason

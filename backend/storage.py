@@ -1,10 +1,11 @@
 """The durable factor log: one SQLite file per session, WAL mode, ``synchronous=FULL``.
 
 The log is the session's history, replayable verbatim: ``batch`` entries (the factors as the client sent
-them), ``retract`` entries (a factor id) and ``checkpoint`` entries (the session's state right after
-re-seeding iSAM2, see :meth:`backend.session.Session.export_state`). Replaying the entries after the last
-checkpoint onto that checkpoint yields a bit-identical session, so a restart reaches the same estimate, and
-restart time is bounded by the distance to the last checkpoint, not by the map's age.
+them), ``retract`` entries (a factor id), ``review`` entries (a read ran a verifier review's changes before the
+next batch could take them, see :meth:`backend.session.Session.flush_review`) and ``checkpoint`` entries (the
+session's state right after re-seeding iSAM2, see :meth:`backend.session.Session.export_state`). Replaying the
+entries after the last checkpoint onto that checkpoint yields a bit-identical session, so a restart reaches the
+same estimate, and restart time is bounded by the distance to the last checkpoint, not by the map's age.
 
 A batch's commit (the fsync that makes it durable, 0.4-2.5 ms here) runs on the log's committer thread while
 the session applies the batch: sqlite releases the GIL for the whole commit, so the two overlap even though
@@ -45,7 +46,7 @@ def check_session_name(name: str) -> str:
 @dataclass(frozen=True)
 class LogEntry:
     seq: int
-    kind: str  # batch | retract | checkpoint
+    kind: str  # batch | retract | review | checkpoint
     payload: object
 
 
@@ -106,6 +107,9 @@ class FactorLog:
 
     def append_retract(self, factor_id: str) -> int:
         return self._append("retract", factor_id.encode())
+
+    def append_review(self) -> int:
+        return self._append("review", b"")
 
     def append_checkpoint(self, state: dict) -> int:
         seq = self._append("checkpoint", pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))

@@ -58,6 +58,8 @@ class SessionHost:
         self.name = name
         self.host = host
         self.log: FactorLog | None = None
+        self._applying = False  # inside Session.apply, whose batch entry is being committed
+        self._flushed_in_batch = False
         self.batches_since_checkpoint = 0
         self.refined_version = -1
         self.restore_s = 0.0
@@ -87,6 +89,9 @@ class SessionHost:
         replayed = 0
         for entry in entries:
             try:
+                if entry.kind == "review":
+                    session.flush_review()
+                    continue
                 if entry.kind == "batch":
                     session.apply(parse_factors(entry.payload))
                 else:
@@ -96,7 +101,16 @@ class SessionHost:
                 log.error("session %s: log entry %d no longer applies (%s); skipped", self.name, entry.seq, exc)
         self.batches_since_checkpoint = replayed
         self.refined_version = session.version if checkpoint and not replayed else -1
+        session.on_flush = self._flushed
         return session
+
+    def _flushed(self) -> None:
+        """The session ran a review's changes before a batch could take them: log where, unless a logged batch
+        reproduces it (one that is being applied; a batch the log drops again logs it after, see :meth:`apply`)."""
+        if self._applying:
+            self._flushed_in_batch = True
+        else:
+            self._durably(self.log.append_review)
 
     # ------------------------------------------------------------------------------------- handlers
     def apply(self, factors: list[dict]) -> dict:
@@ -104,14 +118,17 @@ class SessionHost:
         if self.log is None:
             return self._batch_payload(self.session.apply(specs))
         pending = self.log.begin_batch(factors)  # the commit overlaps the update (see backend.storage)
+        self._applying, self._flushed_in_batch = True, False
         try:
             result = self.session.apply(specs)
         except BaseException:
-            self._drop(pending)
+            self._drop(pending, flushed=self._flushed_in_batch)
             raise
+        finally:
+            self._applying = False
         self._durably(pending.wait)
         if all(f.duplicate for f in result.factors):
-            self._drop(pending)  # a retry of logged factors: the log has them already
+            self._drop(pending, flushed=self._flushed_in_batch)  # a retry of logged factors: the log has them
         else:
             self.batches_since_checkpoint += 1
             if self.batches_since_checkpoint >= self.host.checkpoint_every:
@@ -123,12 +140,15 @@ class SessionHost:
         bytes cross the pipe instead of a pickled tree of Python objects)."""
         return self.apply(batch_from_json(body, max_factors))
 
-    def _drop(self, pending) -> None:
-        """Take back a committed batch the session refused (or that only repeated logged factors)."""
+    def _drop(self, pending, flushed: bool) -> None:
+        """Take back a committed batch the session refused (or that only repeated logged factors); if the session
+        ran a waiting review's changes meanwhile (``flushed``), log that in its place."""
         try:
             self.log.delete(pending.wait())
         except StorageError as exc:  # replay refuses it again, so a leftover entry is harmless
             log.warning("session %s: %s", self.name, exc)
+        if flushed:
+            self._durably(self.log.append_review)
 
     def retract(self, factor_id: str) -> dict:
         result = self.session.retract(factor_id)

@@ -712,6 +712,7 @@ def test_an_update_without_new_poses_keeps_the_newest_poses_at_the_root():
     s.apply([prior("a/0")] + [between(f"a/{i}", f"a/{i + 1}", STEP) for i in range(12)])
     s.apply([loop("a/6", "a/0", LOOP_T, source="later", id="w")])
     assert [d.status for d in s.decisions] == ["pending", "accepted"]
+    assert s.flush_review()  # its own update: no batch came to take it
     root = _root_frontals(s._isam)
     assert s.codec.pose(PoseKey("a", 12)) in root
     assert not root & {s.codec.pose(PoseKey("a", 0)), s.codec.pose(PoseKey("a", 6))}
@@ -735,6 +736,56 @@ def test_a_pending_closure_accepted_at_review_enters_the_graph():
     s.apply([loop("a/3", "a/0", LOOP_T, source="later", id="w")])
     assert s.num_factors == 5
     assert [d.status for d in s.decisions] == ["pending", "accepted"]
+
+
+def _late_acceptance(config: SessionConfig | None = None) -> Session:
+    """Twelve poses of odometry, then a closure the verifier accepts at the review after its batch."""
+    s = Session(config=config, verifier=_Scripted())
+    s.apply([prior("a/0")] + [between(f"a/{i}", f"a/{i + 1}", STEP) for i in range(12)])
+    s.apply([loop("a/12", "a/0", LOOP_T, source="later", id="w")])
+    return s
+
+
+def test_a_review_enters_with_the_next_batch_that_brings_no_closure():
+    """One iSAM2 update instead of two: the journal grows by one entry, which carries the review's closure and
+    the batch's odometry; the estimate is the one that applies the review at once, to iSAM2's step."""
+    merged, at_once = _late_acceptance(), _late_acceptance(SessionConfig(merge_reviews=False))
+    assert merged.review_pending and not at_once.review_pending
+    assert [d.status for d in merged.decisions] == ["pending", "accepted"]  # decided and logged at the review
+    journal = merged.journal_length
+    for s in (merged, at_once):
+        s.apply([between("a/12", "a/13", STEP)])
+    assert merged.journal_length == journal + 1 and not merged.review_pending
+    assert [r.spec.id for r in merged._journal[-1].added] == ["w", None]
+    assert merged.num_factors == at_once.num_factors == 15
+    assert_same_estimate(merged, at_once, 1e-6)
+
+
+def test_a_read_applies_a_waiting_review_first():
+    """Whoever reads sees the review's closure: the same updates in the same order as applying it at once."""
+    merged, at_once = _late_acceptance(), _late_acceptance(SessionConfig(merge_reviews=False))
+    assert merged.version == at_once.version  # the version moves at the review, not when iSAM2 takes it
+    assert snapshot(merged) == snapshot(at_once)
+    assert not merged.review_pending
+
+
+def test_a_batch_with_a_closure_applies_a_waiting_review_before_its_verifier_reads():
+    s = _late_acceptance()
+    journal = s.journal_length
+    s.apply([between("a/12", "a/13", STEP), loop("a/13", "a/1", LOOP_T, id="now")])
+    assert s.journal_length == journal + 2  # the review's update, then the batch's
+    assert [r.spec.id for r in s._journal[-2].added] == ["w"]
+
+
+def test_a_review_waits_on_when_gtsam_fails_on_the_batch_that_carries_it(monkeypatch):
+    s = _late_acceptance(SessionConfig(qr_fallback=False))
+    failures = _failing(monkeypatch, s, "b13", only_cholesky=False)
+    with pytest.raises(OptimizationError):
+        s.apply([between("a/12", "a/13", STEP, id="b13")])
+    assert failures and s.review_pending and not s.has_pose(PoseKey("a", 13))
+    monkeypatch.undo()
+    assert s.num_factors == 14 and not s.review_pending  # the read applied it
+    assert_same_estimate(s, _late_acceptance(SessionConfig(merge_reviews=False)), 1e-9)
 
 
 class _Bending(Verifier):

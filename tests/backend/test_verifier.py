@@ -13,7 +13,7 @@ from scipy.stats import chi2
 from backend.conventions import PoseKey
 from backend.io.graphs import Edge, PoseGraph
 from backend.replay import wire_pose
-from backend.session import Session
+from backend.session import Session, SessionConfig
 from backend.validation import parse_factors
 from backend.verification import Candidate, ConsistencyConfig, ConsistencyVerifier, between_jacobians, kernels
 from backend.verification.geometry import PathCovariance
@@ -89,8 +89,8 @@ def _closure(i: int, j: int, z: gtsam.Pose3, fid: str) -> dict:
             "information": INFO.tolist(), "id": fid}
 
 
-def _run(batches, verifier=None) -> Session:
-    session = Session("t", verifier=verifier or ConsistencyVerifier())
+def _run(batches, verifier=None, config: SessionConfig | None = None) -> Session:
+    session = Session("t", config, verifier=verifier or ConsistencyVerifier())
     for b in batches:
         session.apply(parse_factors(b.factors))
     return session
@@ -915,20 +915,24 @@ def test_closures_the_gate_rejected_while_the_variance_factor_read_lower_are_jud
 
 def _turned_away_then_judged_again(policy: str, fraction: float, poses: int, ids: list[str], status: str,
                                    reason: str, dataset: str = "garage", off: dict | None = None,
-                                   clean: bool = True, on: dict | None = None) -> None:
+                                   clean: bool = True, on: dict | None = None,
+                                   session: SessionConfig | None = None) -> None:
     """``dataset`` (seed 1), its first ``poses``: the true closures ``ids`` were turned away (``status``, a reason
     holding ``reason``) and are accepted at the end, with no false closure standing (unless ``clean`` is False: none
     that does not stand without the rule); without the rule (the config ``off``, by default ``moved_factor=0``: no
-    :meth:`ConsistencyVerifier._regate_moved`) they stay turned away. ``on``: the config with the rule."""
+    :meth:`ConsistencyVerifier._regate_moved`) they stay turned away. ``on``: the config with the rule; ``session``:
+    the session's."""
     from backend import catalogue
 
     batches, _ = outliers.labelled_stream(catalogue.load_graph(dataset), policy, fraction, 1)
-    session = _run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(on or {}))))
+    config = session
+    session = _run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(on or {}))), config)
     turned = {d.id for d in session.decisions if d.status == status and reason in d.reason}
     assert set(ids) <= turned and all(outliers.is_true(k) for k in ids)
     after = _status(session)
     assert [after[k] for k in ids] == ["accepted"] * len(ids)
-    without = _status(_run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(off or {"moved_factor": 0})))))
+    without = _status(_run(batches[:poses], ConsistencyVerifier(ConsistencyConfig(**(off or {"moved_factor": 0}))),
+                           config))
     assert [without[k] for k in ids] == [status] * len(ids)
     standing = {k for k, v in after.items() if outliers.is_false(k) and v == "accepted"}
     assert standing <= {k for k, v in without.items() if outliers.is_false(k) and v == "accepted"}
@@ -953,10 +957,12 @@ def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_esti
     that they stay retracted to the end of the stream (ATE 5.6 mm against the outlier-free 0.30). Run with
     ``timeout_regates=0`` and ``second_set=0``: with candidates judged again after their time-outs the stream takes
     another path, where these four are accepted in a consistent set of 11 and no false closure stands at pose 650
-    (and another with second sets)."""
+    (and another with second sets), and with each review in an update of its own (``merge_reviews=False``): on
+    the path where reviews ride with the next batch, the four are accepted at reviews 449-450 and stay."""
     _turned_away_then_judged_again("local", 1.0, 650, ["true-e561", "true-e562", "true-e563", "true-e565"],
                                    "retracted", "group of 9 is refuted", on={"timeout_regates": 0, "second_set": 0},
-                                   off={"moved_factor": 0, "second_set": 0})
+                                   off={"moved_factor": 0, "second_set": 0},
+                                   session=SessionConfig(merge_reviews=False))
 
 
 def test_candidates_that_waited_in_vain_for_a_consistent_set_are_judged_again_together_once_they_fit(
@@ -986,8 +992,9 @@ def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_can
 
     batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), "random-group", 5.0, 1)
     # with second sets the stream takes another course: 168->217 is accepted in a clique at review 233 and
-    # retracted at 234, without a time-out
-    session = _run(batches[:350], ConsistencyVerifier(ConsistencyConfig(second_set=0)))
+    # retracted at 234, without a time-out; the path traced applies each review in an update of its own
+    session = _run(batches[:350], ConsistencyVerifier(ConsistencyConfig(second_set=0)),
+                   SessionConfig(merge_reviews=False))
     history = [(d.batch, d.status, d.reason) for d in session.decisions if d.id == "false-g403-8057"]
     assert any(status == "rejected" and "no consistent set" in why for _, status, why in history)
     again = [(batch, why) for batch, status, why in history if status == "pending" and "after a time-out" in why]

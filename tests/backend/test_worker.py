@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import pytest
 
 from backend.errors import PosegraphError
 from backend.session import SessionConfig
 from backend.storage import FactorLog, session_log_path
+from backend.verification import Candidate, Decision, SessionView, Status, Verifier
 from backend.worker import HostConfig, SessionHost
 
 IDENTITY = {"t": [0.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]}
@@ -152,3 +154,81 @@ def test_a_checkpoint_lost_to_a_crash_is_taken_at_restart(tmp_path) -> None:
     finally:
         restarted.close()
         reference.close()
+
+
+class _Later(Verifier):
+    """Keeps every closure pending at its batch and accepts it at the review after."""
+
+    name = "later"
+
+    def __init__(self) -> None:
+        self.waiting: list[Candidate] = []
+
+    def decide(self, candidates: Sequence[Candidate], view: SessionView) -> list[Decision]:
+        self.waiting += candidates
+        return [Decision(c, Status.PENDING, "scripted wait") for c in candidates]
+
+    def review(self, view: SessionView) -> list[Decision]:
+        ready, self.waiting = self.waiting, []
+        return [Decision(c, Status.ACCEPTED, "scripted late acceptance") for c in ready]
+
+
+def closure(a: str, b: str, fid: str) -> dict:
+    return {"type": "loop_closure", "from": a, "to": b, "measured": IDENTITY, "sigmas": [0.1] * 6, "id": fid}
+
+
+def log_kinds(path) -> list[str]:
+    log = FactorLog(session_log_path(path, "s"))
+    try:
+        return [entry.kind for entry in log.replay_plan()[1]]
+    finally:
+        log.close()
+
+
+@pytest.fixture
+def later_host(tmp_path, monkeypatch):
+    """A durable host whose verifier accepts closures one review late (so the review waits for a batch)."""
+    monkeypatch.setattr("backend.session.make_verifier", lambda config: _Later())
+    h = SessionHost("s", tmp_path, SessionConfig(), HostConfig(idle_refine_s=0, checkpoint_every=1000))
+    h.apply([prior("r/0", "p")] + [between(f"r/{i - 1}", f"r/{i}", f"b{i}") for i in range(1, 6)])
+    h.apply([closure("r/5", "r/1", "c")])  # accepted at the review after; iSAM2 takes it with the next batch
+    assert h.session.review_pending
+    yield h
+    h.close()
+
+
+def test_a_read_that_applies_a_waiting_review_is_logged_and_replayed(later_host, tmp_path) -> None:
+    """A review a read applies (one update) and one that a batch takes (in the batch's update) give other
+    floats: the log says which happened, so a restart continues bit-identically."""
+    first = later_host.trajectory()
+    later_host.apply([between("r/5", "r/6", "b6")])
+    later_host.apply([closure("r/6", "r/2", "d")])
+    later_host.apply([between("r/6", "r/7", "b7")])  # takes d's review in its update
+    assert first["robots"]["r"][1].shape == (6, 12)
+    _assert_replays_bit_identically(later_host, tmp_path, ["batch", "batch", "review", "batch", "batch", "batch"])
+
+
+def test_a_retried_or_refused_batch_that_applied_a_waiting_review_leaves_a_review_entry(later_host, tmp_path
+                                                                                         ) -> None:
+    """Their batch entries are taken back, so the log must say the review was applied there."""
+    retry = later_host.apply([closure("r/5", "r/1", "c")])  # answered with today's poses: the review's
+    assert [f["duplicate"] for f in retry["factors"]] == [True] and not later_host.session.review_pending
+    later_host.apply([closure("r/5", "r/2", "d")])
+    with pytest.raises(PosegraphError):  # refused (r/9 is unknown) after its verifier's read applied d's review
+        later_host.apply([closure("r/9", "r/2", "e")])
+    assert not later_host.session.review_pending
+    later_host.apply([between("r/5", "r/6", "b6")])
+    _assert_replays_bit_identically(later_host, tmp_path, ["batch", "batch", "review", "batch", "review", "batch"])
+
+
+def _assert_replays_bit_identically(host: SessionHost, path, kinds: list[str]) -> None:
+    """Closed, ``host``'s log holds entries of ``kinds``, and a host restarted from it has the same poses, bit for
+    bit (replayed without its review entries, the first test's log gives poses 1e-15 apart)."""
+    expected = host.session.trajectory_arrays()["r"][1].copy()
+    host.close()
+    assert log_kinds(path) == kinds
+    again = SessionHost("s", path, None, HostConfig(idle_refine_s=0))
+    try:
+        assert (again.session.trajectory_arrays()["r"][1] == expected).all()
+    finally:
+        again.close()
