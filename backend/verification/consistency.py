@@ -26,7 +26,9 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    none of them fails the pairwise test with a member of the clique on short legs (``informative_span``): the test
    neglects the estimate's uncertainty along the legs, so a loop closed far from the supports fails it with some
    of them however true it is (manhattan random 10 %: 43 true closures timed out, ATE 0.894 m against 0.772 m
-   outlier-free; with the second set 0.774 m). A weak candidate in neither is rejected after
+   outlier-free; with the second set 0.774 m). For the same reason a clique on long legs alone does not admit a
+   candidate whose gate is no evidence (weaker than ``informed_ratio``): ``informed_support`` of its members must
+   close their cycle with it on short legs. A weak candidate in neither is rejected after
    ``max_pending_reviews``; pending candidates are re-gated every ``regate_every`` reviews if a
    closure came or went (accepted closures tighten the paths).
 4. Accepted closures enter behind a robust kernel (the client's, else Cauchy, widened to the innovation).
@@ -228,6 +230,14 @@ class ConsistencyConfig(BaseModel):
     informative_span: int = Field(default=50, ge=0, description="A pairwise test is informative when each end of one "
                                   "closure lies within this many poses of an end of the other along one odometry "
                                   "chain: the estimate's legs between them, which the test neglects, are short.")
+    informed_support: int = Field(default=1, ge=0, description="A candidate whose gate is weaker than "
+                                  "``informed_ratio`` and that the maximum clique admits needs this many other "
+                                  "members on informative legs (``informative_span``); else it waits (0: never). "
+                                  "See :meth:`ConsistencyVerifier._informed`.")
+    informed_ratio: float = Field(default=1000.0, gt=0, description="The prediction/measurement variance past which "
+                                  "a gate is no evidence and a clique's long legs none either: ``informed_support``. "
+                                  "Garage random 50 % and 500 % (seed 1) keep no false closure at 10³ or 10⁴ (one "
+                                  "each without); manhattan random 10 % accepts 1,898 and 1,888 true (1,909 without).")
     clique_budget: int = Field(default=20_000, ge=1, description="Nodes a maximum-clique search may visit; past "
                                "them the best clique found is taken (the branch cut completed greedily) and the "
                                "reason says so. 30-70 µs a node on random pools of 120-250 at density 0.8-0.9 "
@@ -1058,10 +1068,15 @@ class ConsistencyVerifier(Verifier):
                 # a candidate contesting a confirmed group needs more candidates in its set than the group has members
                 joins = index in clique and len(clique) >= self.config.min_support and (
                     not entry.fitted or candidates >= self.config.min_support) and candidates > entry.contested
-                in_second = not joins and index in second and not entry.contested
+                uninformed = joins and ratio > self.config.informed_ratio and not self._informed(index, clique)
+                joins = joins and not uninformed
+                in_second = not joins and not uninformed and index in second and not entry.contested
                 joins = joins or in_second
-                agreeing = None if strong or joins or entry.fitted or entry.contested else self._agreeing(index, clique)
+                agreeing = None if strong or joins or uninformed or entry.fitted or entry.contested else (
+                    self._agreeing(index, clique))
                 among = f", {candidates} of them candidates: judged again after a time-out" if entry.fitted else ""
+                bare = (f", in which fewer than {self.config.informed_support} share short legs with it"
+                        if uninformed else "")
                 wanted = f"{self.config.min_support}" + (f" with more than {entry.contested} candidates (the live "
                                                          "members of the confirmed group it contests)"
                                                          if entry.contested else "")
@@ -1080,12 +1095,13 @@ class ConsistencyVerifier(Verifier):
                     changes.append(self._set(entry, Status.REJECTED,
                                              f"{_who(entry.candidate)}: {why}; no consistent set of "
                                              f"{wanted} after {entry.reviews} reviews (largest "
-                                             f"{len(clique)}{' without it' if index not in clique else ''}{among})"))
+                                             f"{len(clique)}{' without it' if index not in clique else ''}"
+                                             f"{among}{bare})"))
                 else:
                     still.append(index)
                     changes.append(self._set(entry, Status.PENDING,
                                              f"{_who(entry.candidate)}: {why}; waiting for a consistent set of "
-                                             f"{wanted} (largest now {len(clique)}{among})"))
+                                             f"{wanted} (largest now {len(clique)}{among}{bare})"))
         self._pending = still
         return [c for c in changes if c is not None]
 
@@ -1157,6 +1173,26 @@ class ConsistencyVerifier(Verifier):
 
         return (near(i.key_from, j.key_from) and near(i.key_to, j.key_to)) or (
             near(i.key_from, j.key_to) and near(i.key_to, j.key_from))
+
+    def _informed(self, index: int, clique: set[int]) -> bool:
+        """Whether ``informed_support`` other members of the clique close their cycle with candidate ``index`` on
+        short legs (:meth:`_informative`). A weak gate says nothing of a candidate, and a pairwise test on long
+        legs little more: it neglects the legs, so a false closure that shares only its near end with true
+        closures of its batch passes with all of them. Measured on garage random 50 % (seed 1): the false closure
+        r/1279 -> r/1489 (gate ratio 20,633) was accepted in a clique of 23 at review 1,491 with no informative
+        member, and folded the map; 17 of the 25 false closures accepted on gates above 10³ had none, and 21 of
+        the 3,414 true ones on weak gates."""
+        need = self.config.informed_support
+        if not need:
+            return True
+        c = self._entries[index].candidate
+        found = 0
+        for j in clique:
+            if j != index and self._informative(c, self._entries[j].candidate):
+                found += 1
+                if found >= need:
+                    return True
+        return False
 
     def _agreeing(self, index: int, clique: set[int]) -> list[int] | None:
         """The members of the maximum clique that a candidate outside it agrees with, if they are

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 from types import SimpleNamespace
 
@@ -944,9 +945,11 @@ def test_closures_rejected_against_an_estimate_that_later_moved_to_them_are_judg
     (the only ones to it) fail their gates against the dead-reckoned estimate of pose 591 (d²/σ0² 248-1,043). The
     closures that follow correct it, they fit it 8 reviews later, and the full check at review 600 judges them again:
     accepted on fresh gates. Without that they stay rejected to the end of the stream (ATE 0.69 mm against the
-    outlier-free 0.30)."""
+    outlier-free 0.30). Run with ``informed_support=0``: on the path where a clique on long legs alone admits no
+    candidate whose gate is no evidence, the three are accepted at review 592 on gates of their own."""
     _turned_away_then_judged_again("random", 0.1, 620, ["true-e796", "true-e797", "true-e798"], "rejected",
-                                   "against the current estimate")
+                                   "against the current estimate", on={"informed_support": 0},
+                                   off={"moved_factor": 0, "informed_support": 0})
 
 
 def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_estimate_fits_them(shared_datasets):
@@ -958,10 +961,12 @@ def test_true_closures_refuted_with_a_false_group_are_judged_again_once_the_esti
     ``timeout_regates=0`` and ``second_set=0``: with candidates judged again after their time-outs the stream takes
     another path, where these four are accepted in a consistent set of 11 and no false closure stands at pose 650
     (and another with second sets), and with each review in an update of its own (``merge_reviews=False``): on
-    the path where reviews ride with the next batch, the four are accepted at reviews 449-450 and stay."""
+    the path where reviews ride with the next batch, the four are accepted at reviews 449-450 and stay), and with
+    ``informed_support=0`` (with it, three of the four are accepted at reviews 468-496, the fourth times out)."""
     _turned_away_then_judged_again("local", 1.0, 650, ["true-e561", "true-e562", "true-e563", "true-e565"],
-                                   "retracted", "group of 9 is refuted", on={"timeout_regates": 0, "second_set": 0},
-                                   off={"moved_factor": 0, "second_set": 0},
+                                   "retracted", "group of 9 is refuted",
+                                   on={"timeout_regates": 0, "second_set": 0, "informed_support": 0},
+                                   off={"moved_factor": 0, "second_set": 0, "informed_support": 0},
                                    session=SessionConfig(merge_reviews=False))
 
 
@@ -992,8 +997,9 @@ def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_can
 
     batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), "random-group", 5.0, 1)
     # with second sets the stream takes another course: 168->217 is accepted in a clique at review 233 and
-    # retracted at 234, without a time-out; the path traced applies each review in an update of its own
-    session = _run(batches[:350], ConsistencyVerifier(ConsistencyConfig(second_set=0)),
+    # retracted at 234, without a time-out, and so it is at 230-231 on the path where a clique on long legs alone
+    # admits no candidate whose gate is no evidence; the path traced applies each review in an update of its own
+    session = _run(batches[:350], ConsistencyVerifier(ConsistencyConfig(second_set=0, informed_support=0)),
                    SessionConfig(merge_reviews=False))
     history = [(d.batch, d.status, d.reason) for d in session.decisions if d.id == "false-g403-8057"]
     assert any(status == "rejected" and "no consistent set" in why for _, status, why in history)
@@ -1946,3 +1952,56 @@ def test_a_batch_whose_clique_search_was_cut_says_so_in_its_reasons(monkeypatch,
     assert "inconsistent with a larger consistent set of 2" in said["false-x"]
     text = f"the search cut at {ConsistencyConfig().clique_budget:,} nodes"
     assert all((text in reason) == cut for reason in said.values())
+
+
+@pytest.mark.parametrize(("informative", "need", "ratio", "share", "accepted"), [
+    (0, 1, 2e4, 0.0, False), (1, 1, 2e4, 0.0, True), (1, 2, 2e4, 0.0, False), (2, 2, 2e4, 0.0, True),
+    (0, 0, 2e4, 0.0, True), (0, 1, 500.0, 0.0, True), (0, 1, 2e4, 0.8, False)])
+def test_a_clique_on_long_legs_alone_does_not_admit_a_candidate_whose_gate_is_no_evidence(
+        monkeypatch, informative, need, ratio, share, accepted):
+    """``informed_support``: a candidate gated weaker than ``informed_ratio`` (here 10³) that the maximum clique
+    holds is accepted only when that many other members close their cycle with it on short legs
+    (:meth:`_informative`); else it waits, and its reason says why. A gate within the ratio is admitted by the
+    clique as before, and agreeing with ``support_share`` of the clique does not stand in for the short legs.
+    (Garage random 50 %, seed 1: a false closure gated at ratio 20,633 was accepted in a clique of 23 whose
+    members shared only its near end, and folded the map.)"""
+    from backend.verification.base import Status
+
+    verifier = _pool_verifier(ConsistencyConfig(informed_support=need, informed_ratio=1e3, support_share=share),
+                              6, pending=1)
+    verifier._entries[0].gated = (verifier._paths.version, 1.0, ratio)
+    clique = [0, 1, 2, 3, 4, 5]
+    verifier._pair_rows[0] = (set(clique[1:]), set(clique[1:]))
+    monkeypatch.setattr(ConsistencyVerifier, "_max_clique", lambda self, pool: (clique, False))
+    for j in clique[1:]:  # every candidate is 0 -> 1: tell them apart by their index
+        verifier._entries[j].candidate = dataclasses.replace(verifier._entries[j].candidate, index=j)
+    short = set(clique[1:1 + informative])
+    monkeypatch.setattr(ConsistencyVerifier, "_informative", lambda self, i, j: i.index in short or j.index in short)
+    joined = []
+    monkeypatch.setattr(ConsistencyVerifier, "_accept", lambda self, e, why: joined.append(why))
+    verifier._pending = [0]
+    verifier._judge_pending()
+    assert bool(joined) == accepted and verifier._pending == ([] if accepted else [0])
+    if not accepted:  # a candidate waiting again is not logged again: its reason is
+        entry = verifier._entries[0]
+        assert entry.status is Status.PENDING
+        assert f"(largest now 6, in which fewer than {need} share short legs with it)" in entry.reason
+    assert ConsistencyConfig().informed_support == 1 and ConsistencyConfig().informed_ratio == 1e3
+
+
+def test_a_false_closure_that_shares_only_its_near_end_with_its_clique_waits(shared_datasets):
+    """garage (shared), random 50 %, first 1,500 poses: ``false-1185`` (r/1279 -> r/1489) passes a gate of
+    prediction/measurement variance 20,633 and sits in a maximum clique of 23 with true closures of its batch,
+    none of them within ``informative_span`` poses of its far end. Without ``informed_support`` (checked with
+    ``ConsistencyConfig(informed_support=0)``, not run here: another 14 s) it is accepted at review 1,490 and
+    stands (it folded the map: ATE 3.07 m at the end of the stream, against 0.30 mm); with it, it waits, and no
+    false closure stands."""
+    from backend import catalogue
+
+    batches, _ = outliers.labelled_stream(catalogue.load_graph("garage"), "random", 0.5, 1)
+    on = _run(batches[:1500])
+    history = [(d.batch, d.status, d.reason) for d in on.decisions if d.id == "false-1185"]
+    assert history and "accepted" not in {status for _, status, _ in history}
+    entry = next(e for e in on.verifier._entries.values() if e.candidate.spec.id == "false-1185")
+    assert entry.reason.endswith("in which fewer than 1 share short legs with it)")  # not logged again
+    assert not [k for k, v in _status(on).items() if outliers.is_false(k) and v == "accepted"]
