@@ -48,7 +48,8 @@ Online, per candidate, deterministic (decisions depend only on the stream and th
    as closures arrive, so a candidate the gate rejected is judged again (at a full check) once its d² over the
    risen σ0² would pass. While provisional groups stand, an innovation is measured against the measurements
    without them: a false group bends the estimate, and true closures measured on it would loosen σ0² until more
-   false groups pass.
+   false groups pass. A group's members calibrate nothing while it is provisional (it must not calibrate the test
+   that judges it); once it is confirmed they do, measured the same way (``calibrate_confirmed``).
 7. Provisional groups: closures accepted on mutual support behind a weak gate form a group; closures accepted
    later on a strong gate whose path runs through it lean on it. Groups are judged again against the
    measurements that include none of them (dead reckoning along the lightest path of odometry and confirmed
@@ -332,6 +333,13 @@ class ConsistencyConfig(BaseModel):
                                            "it), not against the estimate they bend. Measured on garage "
                                            "local-group 50 %: against the estimate σ0² read 0.24 at pose 700 (it "
                                            "is 1e-3) and 72 false closures stood; without the groups, 0.")
+    calibrate_confirmed: bool = Field(default=True, description="A group confirmed calibrates σ0² with its members' "
+                                      "d² against the measurements without any provisional group (its own "
+                                      "included): where most closures are accepted in groups, σ0² otherwise rests "
+                                      "on the few accepted on strong gates. Measured on garage random 500 % seed 2: "
+                                      "σ0² read 1 (its true value 1e-3) for 721 reviews, false closures passed the "
+                                      "loose gates and, when σ0² fell, the fit check retracted 474 true closures "
+                                      "bent by them (ATE 12.4 m); with it 0 false, ATE 0.30 mm as outlier-free.")
     calibration_min_samples: int = Field(default=20, ge=1, description="Accepted closures before σ0² is used.")
     calibration_climb: bool = Field(default=True, description="σ0² is the quantile of the lowest cluster of the "
                                     "window's innovations (:meth:`ConsistencyVerifier._climb`), not of the whole "
@@ -831,8 +839,11 @@ class ConsistencyVerifier(Verifier):
             if d2 is None or not np.isfinite(d2):
                 return
             raw = d2 * self.variance_factor  # uncalibrated
+        self._calibrate_raw(raw, entry.dof)
+
+    def _calibrate_raw(self, raw: float, dof: int) -> None:
         q = self.config.calibration_quantile
-        self._units.append(raw / _chi2_quantile(q, entry.dof))
+        self._units.append(raw / _chi2_quantile(q, dof))
         if len(self._units) >= self.config.calibration_min_samples:
             before = self.variance_factor if len(self._units) > self.config.calibration_min_samples else None
             self.variance_factor = float(np.clip(self._climb() if self.config.calibration_climb else
@@ -841,6 +852,17 @@ class ConsistencyVerifier(Verifier):
             # review, and judge what was rejected meanwhile again. Not at σ0²'s first estimate: measured on
             # manhattan (1 -> 0.09 there), recall 0.960-0.967 -> 0.953-0.959
             self._collapsed |= before is not None and self.variance_factor * self.config.calibration_gap < before
+
+    def _calibrate_group(self, live: list[_Entry], hidden: list[int]) -> None:
+        """σ0² from the members of a group just confirmed (``calibrate_confirmed``), each measured against the
+        measurements without ``hidden`` (every provisional group's factors, the group's own among them): as
+        :meth:`_calibrate` measures a closure accepted while groups stand, and never against the estimate the
+        group bent, nor along the member itself."""
+        if not (self.config.calibrate and self.config.calibrate_confirmed):
+            return
+        for e, d2 in zip(live, self._cycles_d2(live, hidden), strict=True):
+            if d2 is not None and np.isfinite(d2):
+                self._calibrate_raw(d2 * self.variance_factor, e.dof)
 
     def _climb(self) -> float:
         """σ0² from the lowest cluster of units: the window's smallest units up to the first gap of
@@ -1433,6 +1455,7 @@ class ConsistencyVerifier(Verifier):
                 # what leaned on it only through its dependents is hidden with it when it is judged again
                 dependents = dependents + [e.candidate.index for e in self._live(self._indirect.pop(group, []))]
                 self._confirmed[group] = (since, members, dependents)
+                self._calibrate_group(self._live(members), prov)
                 self._confirmed_changes += 1
                 if not self.settled:
                     self._early[group] = (since, members, dependents)

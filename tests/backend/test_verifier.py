@@ -879,8 +879,9 @@ def test_groups_confirmed_before_the_variance_factor_settles_are_judged_again():
     # Without the new solves a strained estimate asks for, the time-outs judged again or second sets: they change
     # which groups stand early on this stream (with the time-outs judged again, or second sets, none is confirmed
     # early).
+    # Nor with confirmed groups calibrating σ0²: the early false groups' members would join its samples.
     config = ConsistencyConfig(calibrate_without_groups=False, resolve_strained=False, timeout_regates=0,
-                               second_set=0)
+                               second_set=0, calibrate_confirmed=False)
     session = _run(batches[:900], ConsistencyVerifier(config))
     late = [d for d in session.decisions if "once σ0² settled" in d.reason]
     assert late and all(outliers.is_false(d.id) and d.status == "retracted" for d in late)
@@ -979,10 +980,13 @@ def test_candidates_that_waited_in_vain_for_a_consistent_set_are_judged_again_to
     accepted at the next review, in a consistent set of 21. Without that (``timeout_regates=0``) they stay
     rejected. (Five false closures stand at pose 1,252 either way, four of them to the end of the stream: this
     row's precision fails.)"""
+    # second sets accept them before they time out; with confirmed groups calibrating σ0² the stream takes another
+    # path
     _turned_away_then_judged_again("local", 5.0, 1252, ["true-e3902", "true-e3941", "true-e3942", "true-e3948",
                                                         "true-e3974", "true-e3977"], "rejected", "no consistent set",
-                                   dataset="manhattan", off={"timeout_regates": 0, "second_set": 0}, clean=False,
-                                   on={"second_set": 0})  # second sets accept them before they time out
+                                   dataset="manhattan", clean=False,
+                                   off={"timeout_regates": 0, "second_set": 0, "calibrate_confirmed": False},
+                                   on={"second_set": 0, "calibrate_confirmed": False})
 
 
 def test_a_candidate_judged_again_after_a_time_out_needs_a_consistent_set_of_candidates_not_of_supports(
@@ -2005,3 +2009,42 @@ def test_a_false_closure_that_shares_only_its_near_end_with_its_clique_waits(sha
     entry = next(e for e in on.verifier._entries.values() if e.candidate.spec.id == "false-1185")
     assert entry.reason.endswith("in which fewer than 1 share short legs with it)")  # not logged again
     assert not [k for k, v in _status(on).items() if outliers.is_false(k) and v == "accepted"]
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_a_confirmed_group_calibrates_the_variance_factor_with_its_members(monkeypatch, on):
+    """``calibrate_confirmed``: when a provisional group is confirmed, each live member's d² against the
+    measurements without the provisional groups (its own hidden too) joins σ0²'s samples, uncalibrated and over
+    χ²'s quantile as an accepted closure's; a member without such a path adds none. Off: the group calibrates
+    nothing, as while it was provisional."""
+    from backend.verification.base import Status
+
+    config = ConsistencyConfig(calibrate_confirmed=on, confirm_after=1)
+    verifier = _pool_verifier(config, 5, pending=1)  # 1..4 accepted
+    verifier._entries[4].status = Status.RETRACTED  # not live: measured for nothing
+    for i in (1, 2, 3, 4):
+        verifier._entries[i].group = 7
+    verifier._groups = {7: (0, [1, 2, 3, 4])}
+    verifier._reviews = 10
+    verifier._units = [0.5] * config.calibration_min_samples
+    verifier.variance_factor = 0.5
+    seen = []
+
+    def cycles_d2(self, entries, without):
+        seen.append(([e.candidate.index for e in entries], list(without)))
+        return [4.0, None, 8.0][:len(entries)]
+
+    monkeypatch.setattr(ConsistencyVerifier, "_group_d2", lambda self, live, hidden: 1.0)
+    monkeypatch.setattr(ConsistencyVerifier, "_strays", lambda self, members, hidden, strict=False: {})
+    monkeypatch.setattr(ConsistencyVerifier, "_provisional_edges", lambda self: [11, 12, 13])
+    monkeypatch.setattr(ConsistencyVerifier, "_cycles_d2", cycles_d2)
+    verifier._check_groups(full=True)
+    assert 7 in verifier._confirmed and not verifier._groups
+    q = chi2.ppf(config.calibration_quantile, 6)
+    added = verifier._units[config.calibration_min_samples:]
+    if on:
+        assert seen == [([1, 2, 3], [11, 12, 13])]
+        assert added == pytest.approx([4.0 * 0.5 / q, 8.0 * 0.5 / q])
+    else:
+        assert seen == [] and added == []
+    assert ConsistencyConfig().calibrate_confirmed
