@@ -1201,9 +1201,9 @@ class ConsistencyVerifier(Verifier):
         short legs (:meth:`_informative`). A weak gate says nothing of a candidate, and a pairwise test on long
         legs little more: it neglects the legs, so a false closure that shares only its near end with true
         closures of its batch passes with all of them. Measured on garage random 50 % (seed 1): the false closure
-        r/1279 -> r/1489 (gate ratio 20,633) was accepted in a clique of 23 at review 1,491 with no informative
-        member, and folded the map; 17 of the 25 false closures accepted on gates above 10³ had none, and 21 of
-        the 3,414 true ones on weak gates."""
+        r/1279 -> r/1489 (gate ratio 20,633) was accepted in a clique of 23 at review 1,490 with no informative
+        member, and folded the map; of the closures accepted on gates above 10³, 17 of the 25 false ones had
+        none, and 12 of the 1,064 true ones."""
         need = self.config.informed_support
         if not need:
             return True
