@@ -1092,7 +1092,7 @@ class ConsistencyVerifier(Verifier):
                     not entry.fitted or candidates >= self.config.min_support) and candidates > entry.contested
                 uninformed = joins and ratio > self.config.informed_ratio and not self._informed(index, clique)
                 joins = joins and not uninformed
-                in_second = not joins and not uninformed and index in second and not entry.contested
+                in_second = not joins and index in second and not entry.contested  # second holds no clique member
                 joins = joins or in_second
                 agreeing = None if strong or joins or uninformed or entry.fitted or entry.contested else (
                     self._agreeing(index, clique))
